@@ -1,0 +1,105 @@
+"""The controller contract and the registry behind ``make_controller``.
+
+Every controller is a class with a pydantic ``Gains`` model (units, bounds, defaults,
+description: one definition serves validation, the OpenAPI schema, the web form and the CLI)
+and the real-time method ``update(measurement, reference) -> torque``.
+
+Contract:
+- ``update`` is the real-time path: no I/O, no logging, no allocation worth naming; it may only
+  use the ``Measurement`` (encoder, gauges and estimates from them), never the plant's state.
+- ``set_gains(**changes)`` validates and stores new gains; they take effect at the next
+  ``update`` (a cycle boundary), keeping the controller's internal states.
+- ``reset()`` clears internal states (integrators, filters).
+- ``bumpless_from(measurement, reference, torque)`` prepares the internal states so that the
+  first output after a switch equals ``torque`` as far as the law allows (the integral or
+  feed-forward states absorb the difference).
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any, ClassVar
+
+from pydantic import BaseModel, ConfigDict
+
+from ..model import FlexLinkModel
+from ..signals import Measurement, RefSample
+
+__all__ = ["Gains", "Controller", "register", "make_controller", "controller_classes"]
+
+
+class Gains(BaseModel):
+    """Base of every gain model: unknown fields refused, NaN/inf refused, frozen."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class Controller(abc.ABC):
+    name: ClassVar[str]
+    description: ClassVar[str]
+    Gains: ClassVar[type[Gains]]
+
+    def __init__(self, model: FlexLinkModel, dt: float = 1e-3, gains: Gains | None = None) -> None:
+        if not dt > 0:
+            raise ValueError(f"dt must be > 0, got {dt}")
+        self.model = model
+        self.dt = float(dt)
+        self.gains = gains if gains is not None else self.Gains()
+        self._apply_gains()
+        self.reset()
+
+    def set_gains(self, **changes: Any) -> Gains:
+        """Validate and apply new gains (merged with the current ones)."""
+        merged = {**self.gains.model_dump(), **changes}
+        self.gains = self.Gains.model_validate(merged)
+        self._apply_gains()
+        return self.gains
+
+    def _apply_gains(self) -> None:  # noqa: B027 - optional hook
+        """Recompute derived coefficients after a gain change (not on the real-time path)."""
+
+    @abc.abstractmethod
+    def reset(self) -> None: ...
+
+    @abc.abstractmethod
+    def update(self, m: Measurement, ref: RefSample) -> float:
+        """Torque [N m] for this cycle. Real-time path."""
+
+    def bumpless_from(self, m: Measurement, ref: RefSample, torque: float) -> None:  # noqa: B027
+        """Prepare states so the next output continues from ``torque``; default: nothing."""
+
+
+_REGISTRY: dict[str, type[Controller]] = {}
+
+
+def register(cls: type[Controller]) -> type[Controller]:
+    """Class decorator adding a controller to the registry under ``cls.name``."""
+    if cls.name in _REGISTRY:
+        raise ValueError(f"controller {cls.name!r} registered twice")
+    _REGISTRY[cls.name] = cls
+    return cls
+
+
+def controller_classes() -> dict[str, type[Controller]]:
+    """Name → class of every registered controller."""
+    return dict(_REGISTRY)
+
+
+def make_controller(
+    name: str,
+    *,
+    model: FlexLinkModel | None = None,
+    dt: float = 1e-3,
+    **gains: Any,
+) -> Controller:
+    """Build a registered controller by name with validated gains.
+
+    ``model`` defaults to the paper rig with 3 modes (what the rig's estimator can see).
+    Raises ``KeyError`` for an unknown name and ``pydantic.ValidationError`` for bad gains.
+    """
+    try:
+        cls = _REGISTRY[name]
+    except KeyError:
+        raise KeyError(f"unknown controller {name!r}; choose from {sorted(_REGISTRY)}") from None
+    model = model if model is not None else FlexLinkModel()
+    return cls(model, dt, cls.Gains.model_validate(gains))
