@@ -158,7 +158,8 @@ class Estimator:
         self._E = self.decoupler.estimator_matrix
         self.hub_rate_filter = FilteredDerivative(dt, rate_cutoff_rad_s, 1)
         self.modal_rate_filter = FilteredDerivative(dt, modal_rate_cutoff_rad_s, n)
-        self._theta_buf = np.zeros(1)
+        self._theta_prev = 0.0
+        self._rate = 0.0
         self.measurement = Measurement(
             strains=np.zeros(self.decoupler.positions.size),
             modal=np.zeros(n),
@@ -176,7 +177,8 @@ class Estimator:
         m = self.measurement
         strains = reading.strains
         theta = reading.hub_angle
-        finite = math.isfinite(theta) and bool(np.all(np.isfinite(strains)))
+        # One reduction instead of isfinite+all: NaN and ±inf survive a sum.
+        finite = math.isfinite(theta) and math.isfinite(strains.sum())
         m.t = reading.t
         m.status = reading.status
         m.valid = finite and not (reading.status & UNUSABLE_STATUS)
@@ -184,13 +186,17 @@ class Estimator:
             # Keep the last good estimate; the supervisor faults on valid=False this cycle.
             return m
         q = self._E @ strains
-        self._theta_buf[0] = theta
+        hub = self.hub_rate_filter
         if not self._primed:
-            self.hub_rate_filter.reset(self._theta_buf)
+            self._theta_prev = theta
+            self._rate = 0.0
             self.modal_rate_filter.reset(q)
             self._primed = True
+        # Scalar Tustin differentiator in plain floats (cheaper than a 1-element array).
+        self._rate = hub.a * self._rate + hub.b * (theta - self._theta_prev)
+        self._theta_prev = theta
         m.hub_angle = theta
-        m.hub_rate = float(self.hub_rate_filter.update(self._theta_buf)[0])
+        m.hub_rate = self._rate
         m.strains[:] = strains
         m.modal[:] = q
         m.modal_rate[:] = self.modal_rate_filter.update(q)

@@ -89,7 +89,7 @@ class StrainGauges:
 
     def clipped(self, volts: FloatArray) -> bool:
         """True when any channel sits on an ADC rail."""
-        return bool(np.any(volts <= -self.adc_range) or np.any(volts >= self.adc_range - self.lsb))
+        return volts.min() <= -self.adc_range or volts.max() >= self.adc_range - self.lsb
 
     def to_strain(self, volts: FloatArray, offset_v: npt.ArrayLike | None = None) -> FloatArray:
         """The calibration: volts [V] → strain [-], removing a known (tared) offset."""

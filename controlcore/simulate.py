@@ -76,34 +76,34 @@ class SimResult:
         return out
 
 
-def _as_reference(reference) -> Callable[[float], RefSample]:
+def _as_reference(reference) -> tuple[Callable[[float], RefSample] | None, RefSample]:
+    """(evaluate, constant): evaluate is None when the reference does not change."""
     if reference is None:
-        zero = RefSample()
-        return lambda t: zero
+        return None, RefSample()
+    if isinstance(reference, bool):
+        raise TypeError("reference must not be a bool")
     if isinstance(reference, int | float):
-        const = RefSample(float(reference), 0.0, 0.0)
-        return lambda t: const
+        return None, RefSample(float(reference), 0.0, 0.0)
     if hasattr(reference, "evaluate"):
-        return reference.evaluate
+        return reference.evaluate, RefSample()
     if callable(reference):
-        return lambda t: RefSample(float(reference(t)), 0.0, 0.0)
+        return (lambda t: RefSample(float(reference(t)), 0.0, 0.0)), RefSample()
     raise TypeError("reference must be a Reference, a number, a callable of t, or None")
 
 
 def _as_control(controller: ControllerLike, dt: float):
-    """A function (t, measurement, ref) -> torque, plus a reset hook."""
+    """(fn, takes_reference, reset): fn(m, ref) for a Controller, fn(t, m) for a callable."""
     if isinstance(controller, Controller):
         if not math.isclose(controller.dt, dt, rel_tol=1e-9):
             raise ValueError(f"controller was built for dt={controller.dt} s, simulate uses {dt} s")
-        update = controller.update
-        return (lambda t, m, r: update(m, r)), controller.reset
+        return controller.update, True, controller.reset
     if isinstance(controller, bool):
         raise TypeError("controller must not be a bool")
     if isinstance(controller, int | float):
         torque = float(controller)
-        return (lambda t, m, r: torque), (lambda: None)
+        return (lambda t, m: torque), False, (lambda: None)
     if callable(controller):
-        return (lambda t, m, r: controller(t, m)), (lambda: None)
+        return controller, False, (lambda: None)
     raise TypeError(
         "controller must be a Controller, a callable (t, measurement) -> torque, or a number"
     )
@@ -141,8 +141,8 @@ def simulate(
     p = model.params
     limit = float(p.torque_limit if torque_limit is None else torque_limit)
     ref_of = _as_reference(reference)
-    control, reset = _as_control(controller, dt)
-    reset()
+    control = _as_control(controller, dt)
+    control[2]()
     plant = Plant(model, dt)
     plant.reset(initial_angle, _pad_modal(model, initial_modal))
     ideal = gauge_noise_v == 0.0 and not adc
@@ -195,7 +195,8 @@ def _run_linear(
     i_eps = i_qd + nm
     i_tip = i_eps + ng
     i_mom = i_tip + 1
-    width = i_mom + 1
+    i_theta, i_ref, i_refr = i_mom + 1, i_mom + 2, i_mom + 3  # logged only (rows of F are 0)
+    width = i_refr + 1
     F = np.zeros((width, width))
     F[:ns, :ns] = plant.Phi  # s' = Φ s + Γ u
     F[:ns, i_u] = plant.Gamma[:, 0]
@@ -227,33 +228,34 @@ def _run_linear(
     res = Encoder(p.encoder_counts_per_rev).resolution
     arm = p.hub_radius + p.beam_length
     ah, bh = est.hub_rate_filter.a, est.hub_rate_filter.b
-    meas_angle = np.empty(steps)
-    refv = np.empty(steps)
-    refr = np.empty(steps)
     theta_prev = math.floor(s0[0] / res + 1e-9) * res
     rate = 0.0
     dot, floor, isfinite = np.dot, math.floor, math.isfinite
+    evaluate, r = ref_of
+    fn, takes_ref, _ = control
     for k in range(steps):
         j = k & 1
         cur, m = bufs[j], meas[j]
         t = k * dt
-        theta = floor(cur[0] / res + 1e-9) * res
+        theta = floor(cur.item(0) / res + 1e-9) * res
         rate = ah * rate + bh * (theta - theta_prev)
         theta_prev = theta
-        tip = cur[i_tip]
+        # Plain floats for the controller: numpy scalars make its arithmetic ~5x slower.
+        tip, moment = cur[i_tip : i_mom + 1].tolist()
         m.t = t
         m.hub_angle = theta
         m.hub_rate = rate
         m.tip_deflection = tip
         m.tip_angle = theta + tip / arm
-        m.root_moment = cur[i_mom]
-        r = ref_of(t)
-        u = control(t, m, r)
+        m.root_moment = moment
+        if evaluate is not None:
+            r = evaluate(t)
+        u = fn(m, r) if takes_ref else fn(t, m)
         u = 0.0 if not isfinite(u) else (limit if u > limit else (-limit if u < -limit else u))
         cur[i_u] = u
-        meas_angle[k] = theta
-        refv[k] = r.value
-        refr[k] = r.rate
+        cur[i_theta] = theta
+        cur[i_ref] = r.value
+        cur[i_refr] = r.rate
         log[k] = cur
         dot(F, cur, out=bufs[1 - j])
     true = log[:, :ns] @ _true_outputs(model).T
@@ -266,12 +268,12 @@ def _run_linear(
         root_moment=true[:, 4].copy(),
         modal=true[:, 5:].copy(),
         strains=log[:, i_eps : i_eps + ng].copy(),
-        measured_angle=meas_angle,
+        measured_angle=log[:, i_theta].copy(),
         modal_estimate=log[:, i_q : i_q + nm].copy(),
         tip_deflection_estimate=log[:, i_tip].copy(),
         torque=log[:, i_u].copy(),
-        reference=refv,
-        reference_rate=refr,
+        reference=log[:, i_ref].copy(),
+        reference_rate=log[:, i_refr].copy(),
         meta={"dt": dt, "path": "linear", "n_modes": model.n_modes},
     )
 
@@ -309,6 +311,8 @@ def _run_general(
     refv = np.empty(steps)
     refr = np.empty(steps)
     reading = Reading(t=0.0, hub_angle=0.0, strains=np.zeros(ng))
+    evaluate, r = ref_of
+    fn, takes_ref, _ = control
     for k in range(steps):
         t = k * dt
         s = plant.state
@@ -320,8 +324,9 @@ def _run_general(
         reading.gauge_volts = volts
         reading.strains = gauges.to_strain(volts)
         m = est.update(reading)
-        r = ref_of(t)
-        u = control(t, m, r)
+        if evaluate is not None:
+            r = evaluate(t)
+        u = fn(m, r) if takes_ref else fn(t, m)
         u = 0.0 if not math.isfinite(u) else max(-limit, min(limit, u))
         true[k] = C_true @ s
         strains[k] = reading.strains

@@ -1,0 +1,219 @@
+"""The fixed-rate control loop on the simulated rig: virtual time, real time, and a process."""
+
+from __future__ import annotations
+
+import functools
+import math
+import threading
+
+import numpy as np
+import pytest
+
+from controlcore.loop import ControlLoop, LoopCommandError
+from controlcore.loop_process import LoopProcess
+from controlcore.safety import Mode
+from controlcore.signals import Reading
+from hw.base import DeviceLostError
+from hw.sim import SimRig
+
+STRAIN_FB = {"kp": 3.0, "kv": 1.2, "g": 1.0}
+
+
+def _virtual_loop(**rig_kw) -> ControlLoop:
+    return ControlLoop(SimRig(clock="virtual", **rig_kw), virtual_time=True, ring_seconds=20)
+
+
+def _columns(loop: ControlLoop, since: int = 0) -> dict[str, np.ndarray]:
+    rows, _ = loop.ring.read_since(since)
+    return {name: rows[:, k] for k, name in enumerate(loop.layout.names)}
+
+
+class FaultyRig(SimRig):
+    """The real sim rig with a fault injected at a chosen read (not a mock: physics runs)."""
+
+    def __init__(self, *, fault_at: int, kind: str, **kw) -> None:
+        super().__init__(clock="virtual", **kw)
+        self.fault_at = fault_at
+        self.kind = kind
+        self.reads = 0
+        self.writes: list[float] = []
+
+    def _do_read(self) -> Reading:
+        r = super()._do_read()
+        self.reads += 1
+        if self.reads >= self.fault_at:
+            if self.kind == "nan":
+                r.strains = r.strains.copy()
+                r.strains[1] = math.nan
+            elif self.kind == "lost":
+                raise DeviceLostError("device unplugged")
+            elif self.kind == "frozen":
+                r.t = self.fault_at * self.dt  # the same timestamp again and again
+        return r
+
+    def _do_write(self, torque_nm: float) -> None:
+        super()._do_write(torque_nm)
+        self.writes.append(torque_nm)
+
+
+def test_strain_feedback_holds_a_step_in_virtual_time() -> None:
+    loop = _virtual_loop()
+    loop.set_controller("strain_feedback", STRAIN_FB)
+    loop.set_reference({"kind": "step", "amplitude": 1.57})
+    loop.run(duration_s=2.0)
+    loop.run_for(2.5)
+    c = _columns(loop)
+    assert loop.mode is Mode.IDLE and loop.status()["reason"] == "run complete"
+    running = c["mode"] == Mode.RUNNING
+    assert running.sum() == 2000  # exactly duration × rate cycles
+    last = np.nonzero(running)[0][-1]
+    assert c["hub_angle"][last] == pytest.approx(1.57, abs=3e-3)
+    assert np.abs(c["torque"]).max() <= 5.0
+    assert np.all(c["torque"][~running] == 0.0)  # zero torque outside RUNNING
+
+
+def test_commands_are_validated_and_name_the_field() -> None:
+    loop = _virtual_loop()
+    with pytest.raises(LoopCommandError) as e:
+        loop.set_controller("pid_of_doom", {})
+    assert e.value.code == "not_found"
+    with pytest.raises(LoopCommandError) as e:
+        loop.set_controller("strain_feedback", {"kp": 3, "kv": 1.2, "g": -1.5})
+    assert e.value.code == "invalid" and e.value.field == "gains.g"
+    with pytest.raises(LoopCommandError) as e:
+        loop.set_controller("strain_feedback", {"kp": math.nan})
+    assert e.value.code == "invalid" and e.value.field == "gains.kp"
+    with pytest.raises(LoopCommandError) as e:
+        loop.set_gains({"warp": 9})
+    assert e.value.code == "invalid" and "warp" in e.value.field
+    with pytest.raises(LoopCommandError) as e:
+        loop.run(duration_s=-1)
+    assert e.value.field == "duration_s"
+    with pytest.raises(LoopCommandError) as e:
+        loop.set_reference({"kind": "sine", "amplitude": 0.2, "frequency_hz": 900.0})
+    assert e.value.code == "invalid"
+    # Nothing above changed the loop.
+    assert loop.status()["controller"]["name"] == "joint_pd"
+
+
+def test_nan_sensor_gives_zero_torque_in_the_same_cycle() -> None:
+    rig = FaultyRig(fault_at=300, kind="nan")
+    loop = ControlLoop(rig, virtual_time=True)
+    loop.set_controller("strain_feedback", STRAIN_FB)
+    loop.set_reference({"kind": "step", "amplitude": 1.0})
+    loop.run()
+    loop.run_for(0.5)
+    c = _columns(loop)
+    k = 299  # the 300th read is cycle index 299
+    assert c["mode"][k - 1] == Mode.RUNNING and c["torque"][k - 1] != 0.0
+    assert c["mode"][k] == Mode.FAULT and c["torque"][k] == 0.0
+    assert len(rig.writes) == k  # no torque was written in the faulty cycle or after
+    assert "unusable measurement" in loop.status()["reason"]
+
+
+def test_a_vanished_device_faults_and_recovers_after_reset() -> None:
+    rig = FaultyRig(fault_at=100, kind="lost")
+    loop = ControlLoop(rig, virtual_time=True)
+    loop.set_reference({"kind": "step", "amplitude": 0.5})
+    loop.run()
+    loop.run_for(0.3)  # the loop keeps cycling through the failure
+    st = loop.status()
+    assert st["mode"] == "FAULT" and "device unplugged" in st["reason"]
+    assert st["timing"]["cycles"] == 300
+    rig.fault_at = 10**9  # plugged back in
+    loop.reset()
+    assert loop.mode is Mode.IDLE and rig.state.value == "inactive"
+    loop.run(duration_s=0.1)
+    loop.run_for(0.2)
+    assert loop.status()["reason"] == "run complete"
+
+
+def test_frozen_readings_are_stale_and_fault() -> None:
+    rig = FaultyRig(fault_at=50, kind="frozen")
+    loop = ControlLoop(rig, virtual_time=True)
+    loop.run()
+    loop.run_for(0.1)
+    st = loop.status()
+    assert st["mode"] == "FAULT"
+    fault_t = [tr["t"] for tr in st["transitions"] if tr["to"] == "FAULT"][0]
+    # Stale after more than `stale_periods` (2) repeats of the same timestamp.
+    assert fault_t == pytest.approx(0.052, abs=1.5e-3)
+
+
+def test_live_gain_change_and_bumpless_controller_switch() -> None:
+    loop = _virtual_loop()
+    loop.set_controller("joint_pd", {"kp": 2.0, "kd": 0.8})
+    loop.set_reference({"kind": "step", "amplitude": 1.0})
+    loop.run()
+    loop.run_for(0.4)
+    assert loop.set_gains({"kp": 2.5})["gains"]["kp"] == 2.5
+    loop.run_for(0.2)
+    before = loop.ring.seq
+    loop.set_controller("strain_feedback", STRAIN_FB)
+    loop.run_for(0.2)
+    c = _columns(loop)
+    tau = c["torque"]
+    jump = abs(tau[before] - tau[before - 1])
+    typical = np.abs(np.diff(tau[before - 200 : before])).max()
+    # The switch costs no more than the ordinary cycle-to-cycle change (with 20 % margin).
+    assert jump <= 1.2 * typical + 1e-6
+    assert loop.status()["controller"]["name"] == "strain_feedback"
+
+
+def test_estop_latches_in_real_time_from_another_thread() -> None:
+    loop = ControlLoop(SimRig(clock="realtime"), rate_hz=1000.0)
+    loop.start()
+    try:
+        loop.set_controller("strain_feedback", STRAIN_FB)
+        loop.set_reference({"kind": "step", "amplitude": 1.0})
+        loop.run()
+        seen_running = threading.Event()
+        seq = 0
+        while not seen_running.is_set():
+            rows, seq = loop.ring.read_since(seq)
+            if rows.size and (rows[:, loop.layout.index["torque"]] != 0).any():
+                seen_running.set()
+        threading.Thread(target=loop.estop).start()
+        while loop.mode is not Mode.ESTOP:
+            pass
+        mark = loop.ring.seq
+        with pytest.raises(LoopCommandError, match="reset first"):
+            loop.run()
+        # Wait for 50 more cycles, then check that all of them applied zero torque.
+        while loop.ring.seq < mark + 50:
+            pass
+        c = _columns(loop, mark)
+        assert np.all(c["torque"] == 0.0) and np.all(c["mode"] == Mode.ESTOP)
+        timing = loop.status()["timing"]
+        assert timing["cycles"] > 0 and timing["period_error_p99_s"] >= 0.0
+    finally:
+        loop.shutdown()
+    assert loop.backend.state.value == "unconfigured"
+
+
+def test_loop_in_its_own_process_streams_through_shared_memory() -> None:
+    factory = functools.partial(SimRig, clock="realtime")
+    proc = LoopProcess(factory, rate_hz=1000.0, spin_s=0.0)
+    try:
+        assert proc.set_controller("strain_feedback", STRAIN_FB)["name"] == "strain_feedback"
+        proc.set_reference({"kind": "step", "amplitude": 0.5})
+        with pytest.raises(LoopCommandError) as e:
+            proc.set_controller("nope", {})
+        assert e.value.code == "not_found"
+        proc.run(duration_s=1.0)
+        seq, angles = 0, []
+        while proc.status()["mode"] == "RUNNING" or not angles:
+            rows, seq = proc.ring.read_since(seq)
+            if rows.size:
+                angles.extend(rows[:, proc.layout.index["hub_angle"]].tolist())
+        assert max(angles) > 0.4  # the beam moved to 0.5 rad
+        assert proc.status()["reason"] == "run complete"
+        # A crashed loop process reads as FAULT; reset starts a new one.
+        proc.kill("test: killed")
+        assert proc.status()["mode"] == "FAULT"
+        with pytest.raises(LoopCommandError):
+            proc.run()
+        assert proc.reset()["restarted"] is True
+        assert proc.status()["mode"] == "IDLE"
+    finally:
+        proc.shutdown()
