@@ -105,7 +105,12 @@ def main() -> None:
         t_pc = float("nan")
     steps = int(DURATION / DT)
     rows = [
-        ("controlcore.simulate (1 plant, sensors + estimator)", t_sim, DURATION / t_sim, steps / t_sim),
+        (
+            "controlcore.simulate (1 plant, sensors + estimator)",
+            t_sim,
+            DURATION / t_sim,
+            steps / t_sim,
+        ),
         ("BatchPlant, 1,000 plants", t_batch, DURATION / t_batch * 1000, 1000 * steps / t_batch),
         ("scipy solve_ivp RK45 (1 plant)", t_ivp, DURATION / t_ivp, steps / t_ivp),
         ("python-control input_output_response", t_pc, DURATION / t_pc, steps / t_pc),
@@ -115,7 +120,9 @@ def main() -> None:
         "|---|---|---|---|---|",
     ]
     for name, t, rtf, sps in rows:
-        lines.append(f"| {name} | {t:.4f} | {rtf:,.0f}× | {sps:,.0f} | {sps / (steps / t_ivp):.1f}× |")
+        lines.append(
+            f"| {name} | {t:.4f} | {rtf:,.0f}× | {sps:,.0f} | {sps / (steps / t_ivp):.1f}× |"
+        )
     table = "\n".join(lines)
     header = (
         f"10 s closed loop at 1 kHz, PD on the hub, 3-mode rig. Best of several runs, "

@@ -117,6 +117,7 @@ class SimRig(HardwareBackend):
         self._delay_line: collections.deque[float] = collections.deque([0.0] * n_delay)
         self._side = 1.0  # backlash contact side
         self._gap_time_left = 0.0  # [s] rotor still crossing the gap
+        self._gap_time_total = 0.0  # [s] duration of the current crossing
         self._seq = 0
         self._enabled = False
 
@@ -174,6 +175,18 @@ class SimRig(HardwareBackend):
         for _ in range(steps):
             self._step_plant()
 
+    def retime(self, dt: float) -> None:
+        """Change the step period [s], keeping the physical state (the emulator's rate switch)."""
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be finite and > 0, got {dt}")
+        state = self.plant.state.copy()
+        self.dt = float(dt)
+        self.plant = Plant(self.model, self.dt)
+        self.plant.state = state
+        n_delay = int(round(self.actuator.delay_s / self.dt))
+        held = self._command if self._enabled else 0.0
+        self._delay_line = collections.deque([held] * n_delay)
+
     # --- physics -------------------------------------------------------------------------
     def _step_plant(self) -> None:
         a = self.actuator
@@ -198,6 +211,7 @@ class SimRig(HardwareBackend):
             if side != self._side:
                 self._side = side
                 self._gap_time_left = math.sqrt(2.0 * a.backlash_rad * a.rotor_inertia / abs(tau))
+                self._gap_time_total = self._gap_time_left
         if self._gap_time_left > 0:
             self._gap_time_left -= self.dt
             return 0.0
@@ -209,7 +223,11 @@ class SimRig(HardwareBackend):
         b = self.actuator.backlash_rad
         if b <= 0:
             return theta
-        # While crossing, the rotor is part-way through the gap; at contact it sits at ±b/2.
+        if self._gap_time_left > 0 and self._gap_time_total > 0:
+            # Crossing under constant torque: distance grows with the square of the time spent.
+            frac = 1.0 - self._gap_time_left / self._gap_time_total
+            return theta + self._side * b * (frac * frac - 0.5)
+        # At contact the rotor sits at ±b/2 from the hub.
         return theta + self._side * b / 2.0
 
     # --- real-time path ------------------------------------------------------------------

@@ -181,7 +181,9 @@ def _metrics(result: dict[str, Any], spec: dict[str, Any]) -> dict[str, Any]:
             )  # fmt: skip
             out["step"] = m.to_dict()
         elif kind in ("sine", "square", "chirp"):
-            out["tracking"] = analysis.tracking_error(t, col["tip_angle"], col["reference"]).to_dict()
+            out["tracking"] = analysis.tracking_error(
+                t, col["tip_angle"], col["reference"]
+            ).to_dict()
     except Exception as exc:  # noqa: BLE001 - metrics are a bonus, the data are written anyway
         out["metrics_error"] = f"{type(exc).__name__}: {exc}"
     return out

@@ -18,6 +18,7 @@ Contract:
 from __future__ import annotations
 
 import abc
+import math
 from typing import Any, ClassVar
 
 from pydantic import BaseModel, ConfigDict
@@ -25,7 +26,14 @@ from pydantic import BaseModel, ConfigDict
 from ..model import FlexLinkModel
 from ..signals import Measurement, RefSample
 
-__all__ = ["Gains", "Controller", "register", "make_controller", "controller_classes"]
+__all__ = [
+    "Gains",
+    "Controller",
+    "TransferOffset",
+    "register",
+    "make_controller",
+    "controller_classes",
+]
 
 
 class Gains(BaseModel):
@@ -67,6 +75,36 @@ class Controller(abc.ABC):
 
     def bumpless_from(self, m: Measurement, ref: RefSample, torque: float) -> None:  # noqa: B027
         """Prepare states so the next output continues from ``torque``; default: nothing."""
+
+
+class TransferOffset:
+    """A torque offset that decays to zero: bumpless transfer for laws without an integrator.
+
+    ``arm(delta)`` stores the difference between the torque applied before a switch and what
+    the new law asks for; ``next()`` returns it and lets it decay as exp(−t/T) with
+    ``time_constant`` T [s], so the output moves smoothly onto the new law. Real-time safe.
+    """
+
+    __slots__ = ("value", "_decay")
+
+    def __init__(self, dt: float, time_constant: float = 0.2) -> None:
+        if not (time_constant > 0 and math.isfinite(time_constant)):
+            raise ValueError(f"time_constant must be finite and > 0 s, got {time_constant}")
+        self._decay = math.exp(-dt / time_constant)
+        self.value = 0.0  # [N m]
+
+    def arm(self, delta: float) -> None:
+        self.value = float(delta) if math.isfinite(delta) else 0.0
+
+    def clear(self) -> None:
+        self.value = 0.0
+
+    def next(self) -> float:
+        """Offset [N m] for this cycle; decays for the next one."""
+        v = self.value
+        if v != 0.0:
+            self.value = v * self._decay if abs(v) > 1e-12 else 0.0
+        return v
 
 
 _REGISTRY: dict[str, type[Controller]] = {}

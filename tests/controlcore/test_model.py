@@ -68,9 +68,7 @@ def test_zeros_of_torque_to_hub_angle_are_the_clamped_free_frequencies() -> None
     # Cross-check numerically: the τ→θ transfer function's numerator vanishes at jωᵢ.
     A, B = model.A, model.B
     C = model.output_matrix("hub_angle")
-    undamped = FlexLinkModel(
-        FlexLinkParams(hub_friction=0.0, damping_ratios=(0.0,)), n_modes=5
-    )
+    undamped = FlexLinkModel(FlexLinkParams(hub_friction=0.0, damping_ratios=(0.0,)), n_modes=5)
     A, B = undamped.A, undamped.B
     for w in undamped.clamped_free_omegas[:3]:
         g = C @ np.linalg.solve(1j * w * np.eye(A.shape[0]) - A, B)
@@ -137,9 +135,7 @@ def test_named_outputs(model3: FlexLinkModel) -> None:
     assert (model3.output_matrix("tip_angle") @ s)[0] == pytest.approx(0.3 + tip / 1.0)
     strains = model3.output_matrix("strain") @ s
     assert strains.shape == (3,)
-    expected_root = model3.params.flexural_rigidity * (
-        model3.modes.root_curvature @ s[1:4]
-    )
+    expected_root = model3.params.flexural_rigidity * (model3.modes.root_curvature @ s[1:4])
     assert (model3.output_matrix("root_moment") @ s)[0] == pytest.approx(expected_root)
     ymir = model3.output_matrix("y_mir", modal_weights=[1, 1, 1]) @ s
     assert ymir[0] == pytest.approx(1.0 * 0.3 - (0.01 + 0.002 + 0.0005))

@@ -5,7 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controlcore.modes import MAX_MODES, ClampedFreeModes, _gauss_legendre_panels, clamped_free_eigenvalues
+from controlcore.modes import (
+    MAX_MODES,
+    ClampedFreeModes,
+    _gauss_legendre_panels,
+    clamped_free_eigenvalues,
+)
 from controlcore.params import FlexLinkParams
 
 

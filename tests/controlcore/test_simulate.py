@@ -30,7 +30,9 @@ def test_constant_torque_spins_the_rigid_body() -> None:
     model = FlexLinkModel(FlexLinkParams(hub_friction=0.0), 3)
     res = simulate(model, 0.1, None, 1.0)
     # θ(1 s) ≈ ½ τ/J t² for the rigid part; the beam's flexing averages out to ~1 %.
-    assert res.hub_angle[-1] == pytest.approx(0.5 * 0.1 / model.M[0, 0] * (1.0 - 1e-3) ** 2, rel=0.02)
+    assert res.hub_angle[-1] == pytest.approx(
+        0.5 * 0.1 / model.M[0, 0] * (1.0 - 1e-3) ** 2, rel=0.02
+    )
     assert np.all(res.torque == 0.1)
 
 
