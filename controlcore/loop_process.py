@@ -17,6 +17,7 @@ child; on a physical rig the device's own watchdog has zeroed the torque within 
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import threading
 import traceback
 from collections.abc import Callable
@@ -33,8 +34,19 @@ __all__ = ["LoopProcess"]
 _CTX = mp.get_context("spawn")  # fork is unsafe beside uvicorn's and viser's threads
 
 
-def _child_main(conn, backend_factory, loop_kwargs: dict[str, Any]) -> None:
+def _child_main(conn, backend_factory, loop_kwargs: dict[str, Any], cpu: int | None) -> None:
     """The loop process: build backend + loop, then serve commands until told to stop."""
+    if cpu is not None:
+        # A core of its own, and a higher weight than the server's threads (needs root;
+        # without it the loop still runs, only less protected).
+        try:
+            os.sched_setaffinity(0, {cpu})
+        except OSError:
+            pass
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, -10)
+        except OSError:
+            pass
     try:
         backend = backend_factory()
         loop = ControlLoop(backend, shared_ring=True, **loop_kwargs)
@@ -94,6 +106,10 @@ class LoopProcess:
         child, e.g. ``functools.partial(hw.make_backend, "sim", clock="realtime")``).
     start_timeout_s:
         How long to wait for the child to report ready.
+    isolate_cpu:
+        Give the loop the last CPU to itself: the child pins itself there (and raises its
+        priority where allowed), and the calling thread — and every thread it starts later,
+        such as uvicorn's and viser's — is pinned to the other CPUs. Needs ≥ 2 CPUs.
     **loop_kwargs:
         Passed to ``ControlLoop`` (rate_hz, spin_s, ring_seconds, limits, controller, ...).
     """
@@ -103,6 +119,7 @@ class LoopProcess:
         backend_factory: Callable[[], Any],
         *,
         start_timeout_s: float = 30.0,
+        isolate_cpu: bool = False,
         **loop_kwargs: Any,
     ) -> None:
         loop_kwargs.setdefault("spin_s", 1.0 / loop_kwargs.get("rate_hz", 1000.0))
@@ -114,14 +131,20 @@ class LoopProcess:
         self._conn: Any = None
         self.ring: SampleRing | None = None
         self._dead_reason = ""
+        self._cpu: int | None = None
+        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+        if isolate_cpu and len(cpus) >= 2:
+            self._cpu = cpus[-1]
         self._spawn()
+        if self._cpu is not None:
+            os.sched_setaffinity(0, set(cpus) - {self._cpu})
 
     # --- child management ----------------------------------------------------------------
     def _spawn(self) -> None:
         parent, child = _CTX.Pipe()
         proc = _CTX.Process(
             target=_child_main,
-            args=(child, self._factory, self._kwargs),
+            args=(child, self._factory, self._kwargs, self._cpu),
             name="flexlab-loop",
             daemon=True,
         )

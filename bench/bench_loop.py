@@ -1,0 +1,118 @@
+"""Timing of the 1 kHz control loop (issue 3): thread vs process, idle vs beside busy threads.
+
+For each configuration the loop runs strain feedback on the real-time sim rig for N seconds
+(default 60) and reports the period error (cycle start minus its absolute deadline) p50 /
+p99 / max, the execution time p50 / p99 and the overruns. "busy" adds two CPU-bound Python
+threads to the process that owns the loop (as uvicorn and viser will be). The idle thread
+loop with sleep-only pacing is the baseline the others are compared with.
+
+Run:  .venv/bin/python bench/bench_loop.py [--seconds 60] [--write]
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench_simulate import write_section  # noqa: E402
+
+from controlcore.loop import ControlLoop  # noqa: E402
+from controlcore.loop_process import LoopProcess  # noqa: E402
+from hw.sim import SimRig  # noqa: E402
+
+
+def _busy(stop: threading.Event) -> None:
+    x = 0
+    while not stop.is_set():
+        x = (x * 31 + 7) % 1_000_003
+
+
+def _measure(kind: str, spin_s: float, busy: bool, seconds: float) -> dict:
+    all_cpus = os.sched_getaffinity(0)
+    stop = threading.Event()
+    threads = [threading.Thread(target=_busy, args=(stop,), daemon=True) for _ in range(2 * busy)]
+    if kind == "thread":
+        loop = ControlLoop(SimRig(clock="realtime"), spin_s=spin_s)
+        loop.start()
+    else:
+        loop = LoopProcess(
+            functools.partial(SimRig, clock="realtime"),
+            spin_s=spin_s,
+            isolate_cpu=kind == "process, isolated",
+        )
+    try:
+        loop.set_controller("strain_feedback", {"kp": 3.0, "kv": 1.2, "g": 1.0})
+        loop.set_reference({"kind": "sine", "amplitude": 0.3, "frequency_hz": 0.5})
+        for t in threads:
+            t.start()
+        loop.run()
+        before = loop.status()["timing"]
+        time.sleep(seconds)  # the benchmark's measuring window, not a synchronisation
+        after = loop.status()
+    finally:
+        stop.set()
+        loop.shutdown()
+        os.sched_setaffinity(0, all_cpus)
+    t = after["timing"]
+    return {
+        "p50": t["period_error_p50_s"],
+        "p99": t["period_error_p99_s"],
+        "max": t["period_error_max_s"],
+        "exec_p50": t["exec_time_p50_s"],
+        "exec_p99": t["exec_time_p99_s"],
+        "overruns": t["overruns"] - before["overruns"],
+        "cycles": t["cycles"] - before["cycles"],
+        "mode": after["mode"],
+    }
+
+
+CONFIGS = [
+    ("thread, sleep only (baseline)", "thread", 0.0, False),
+    ("thread, sleep only, 2 busy threads", "thread", 0.0, True),
+    ("thread, spin last 1 ms", "thread", 1e-3, False),
+    ("thread, spin last 1 ms, 2 busy threads", "thread", 1e-3, True),
+    ("process, spin last 1 ms", "process", 1e-3, False),
+    ("process, spin last 1 ms, 2 busy threads in the server", "process", 1e-3, True),
+    ("process on its own CPU, spin", "process, isolated", 1e-3, False),
+    ("process on its own CPU, spin, 2 busy threads in the server", "process, isolated", 1e-3, True),
+]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--write", action="store_true")
+    args = ap.parse_args()
+    lines = [
+        "| configuration | period error p50 [ms] | p99 [ms] | max [ms] | exec p50 [ms] "
+        "| exec p99 [ms] | overruns | p99 vs baseline |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    base = None
+    for label, kind, spin, busy in CONFIGS:
+        r = _measure(kind, spin, busy, args.seconds)
+        base = base or r["p99"]
+        lines.append(
+            f"| {label} | {r['p50'] * 1e3:.3f} | {r['p99'] * 1e3:.3f} | {r['max'] * 1e3:.2f} | "
+            f"{r['exec_p50'] * 1e3:.3f} | {r['exec_p99'] * 1e3:.3f} | {r['overruns']} | "
+            f"{r['p99'] / base:.2f} |"
+        )
+        print(lines[-1], flush=True)
+    header = (
+        f"1 kHz loop, strain feedback on the real-time sim rig, {args.seconds:.0f} s per row, "
+        f"2-core machine, {time.strftime('%Y-%m-%d')}. Period error = cycle start − deadline."
+    )
+    print(header)
+    if args.write:
+        write_section("Control loop", header + "\n\n" + "\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
