@@ -148,6 +148,7 @@ def run_experiment(spec: dict[str, Any], *, progress: bool = False) -> dict[str,
             bar.update(1)
     if bar is not None:
         bar.close()
+    loop.run_for(2 * loop.dt)  # the cycle that sees the duration elapse ends the run
     status = loop.status()
     run = status["run"]
     rows, _ = loop.ring.read_since(run["start_seq"])
