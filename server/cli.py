@@ -271,8 +271,11 @@ def _cmd_emulator(args: argparse.Namespace, rest: list[str]) -> int:
 
 # --- export ------------------------------------------------------------------------------
 def _cmd_export(args: argparse.Namespace) -> int:
-    run_dir = Path(args.data_dir) / str(args.run_id)
-    source = next((p for p in (run_dir / "samples.csv", run_dir / "data.csv") if p.exists()), None)
+    names = [str(args.run_id)]
+    if str(args.run_id).isdigit():
+        names.insert(0, f"run-{int(args.run_id):06d}")  # the recorder's folder naming
+    candidates = [Path(args.data_dir) / n / "samples.csv" for n in names]
+    source = next((p for p in candidates if p.exists()), None)
     if source is None:
         return _die(f"no recorded run {args.run_id!r} under {args.data_dir}", EXIT_USAGE)
     data = source.read_bytes()
