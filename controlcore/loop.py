@@ -261,20 +261,19 @@ class ControlLoop:
         return self._submit(apply)
 
     def set_gains(self, gains: dict[str, Any]) -> dict[str, Any]:
-        """Change some gains of the current controller, live."""
+        """Change some gains of the current controller, live (states are kept)."""
         if not isinstance(gains, dict):
             raise LoopCommandError("invalid", "gains must be an object", "gains")
         ctrl = self._controller
-        merged = {**ctrl.gains.model_dump(), **gains}
         try:
-            validated = ctrl.Gains.model_validate(merged)
+            commit = ctrl.prepare_gains(**gains)  # validation and design, in this thread
         except Exception as exc:
             raise _validation_error(exc, "gains") from exc
 
         def apply() -> dict[str, Any]:
             if self._controller is not ctrl:
                 raise LoopCommandError("conflict", "the controller changed meanwhile")
-            ctrl.set_gains(**validated.model_dump())
+            commit()
             self._controller_spec = {"name": ctrl.name, "gains": ctrl.gains.model_dump()}
             return dict(self._controller_spec)
 

@@ -11,14 +11,17 @@ Contract:
   ``update`` (a cycle boundary), keeping the controller's internal states.
 - ``reset()`` clears internal states (integrators, filters).
 - ``bumpless_from(measurement, reference, torque)`` prepares the internal states so that the
-  first output after a switch equals ``torque`` as far as the law allows (the integral or
-  feed-forward states absorb the difference).
+  first output after a switch equals ``torque`` as far as the law allows (filters start from
+  the measurement; the difference is absorbed by an integrator or by a ``TransferOffset`` that
+  decays onto the new law).
 """
 
 from __future__ import annotations
 
 import abc
+import copy
 import math
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 from pydantic import BaseModel, ConfigDict
@@ -58,10 +61,31 @@ class Controller(abc.ABC):
 
     def set_gains(self, **changes: Any) -> Gains:
         """Validate and apply new gains (merged with the current ones)."""
-        merged = {**self.gains.model_dump(), **changes}
-        self.gains = self.Gains.model_validate(merged)
-        self._apply_gains()
+        self.prepare_gains(**changes)()
         return self.gains
+
+    def prepare_gains(self, **changes: Any) -> Callable[[], None]:
+        """Validate new gains and precompute what depends on them, outside the loop.
+
+        Returns a cheap ``commit()`` for the loop thread. The design work (``_apply_gains``,
+        which may solve Riccati equations for milliseconds) runs here on a shallow copy; the
+        commit only rebinds the attributes that ``_apply_gains`` rebound, so internal states
+        the loop updated meanwhile are kept.
+        """
+        merged = {**self.gains.model_dump(), **changes}
+        gains = self.Gains.model_validate(merged)
+        shadow = copy.copy(self)
+        shadow.gains = gains
+        before = dict(vars(shadow))
+        shadow._apply_gains()
+        after = vars(shadow)
+        updates = {k: v for k, v in after.items() if k not in before or before[k] is not v}
+        updates["gains"] = gains
+
+        def commit() -> None:
+            self.__dict__.update(updates)
+
+        return commit
 
     def _apply_gains(self) -> None:  # noqa: B027 - optional hook
         """Recompute derived coefficients after a gain change (not on the real-time path)."""

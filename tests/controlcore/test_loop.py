@@ -217,3 +217,30 @@ def test_loop_in_its_own_process_streams_through_shared_memory() -> None:
         assert proc.status()["mode"] == "IDLE"
     finally:
         proc.shutdown()
+
+
+def test_gain_design_happens_before_the_cycle_and_keeps_states() -> None:
+    """prepare_gains does the (slow) design outside the loop; commit keeps live states."""
+    from controlcore.controllers import make_controller
+    from controlcore.model import FlexLinkModel
+    from controlcore.signals import Measurement, RefSample
+
+    ctrl = make_controller("lqr", model=FlexLinkModel(n_modes=3), q_integral=5.0)
+    m = Measurement(strains=np.zeros(3), modal=np.zeros(3), modal_rate=np.zeros(3))
+    m.hub_angle = 0.1
+    for _ in range(50):
+        ctrl.update(m, RefSample(0.5))
+    old_gains = ctrl.gains
+    commit = ctrl.prepare_gains(q_theta=20.0)
+    assert ctrl.gains is old_gains  # nothing changed before the commit
+    for _ in range(5):  # the loop keeps running meanwhile
+        ctrl.update(m, RefSample(0.5))
+    integral, filter_state, old_K = ctrl._z, ctrl._xy, ctrl._K.copy()
+    assert integral != 0.0
+    commit()
+    assert ctrl.gains.q_theta == 20.0
+    assert not np.allclose(ctrl._K, old_K)  # the new design is in
+    # The states the cycles above moved (integrator, Kalman state) survived the commit.
+    assert ctrl._z == integral and ctrl._xy is filter_state
+    with pytest.raises(Exception, match="q_theta"):
+        ctrl.prepare_gains(q_theta=-1.0)

@@ -1,0 +1,368 @@
+"""Analysis of runs: step metrics, tracking error for periodic references, FFT peak picking.
+
+Pure functions on sampled arrays (time [s] and signals in SI), returning named records with a
+``to_dict()`` that is JSON-ready (non-finite numbers become ``None``).
+
+- :func:`step_metrics`: 10–90 % rise time, 2 % settling time, overshoot, steady-state error,
+  peak torque and peak tip deflection of a step response (:class:`StepMetrics`).
+- :func:`tracking_metrics`: RMS and max tracking error, gain and phase lag (first-harmonic fit
+  at a known frequency, else cross-correlation) for periodic references
+  (:class:`TrackingMetrics`).
+- :func:`amplitude_spectrum` and :func:`find_peaks`: single-sided amplitude spectrum with a
+  Hann window and refined peak frequencies (the paper's Fig. 8).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = [
+    "StepMetrics",
+    "step_metrics",
+    "TrackingMetrics",
+    "tracking_metrics",
+    "Spectrum",
+    "SpectralPeak",
+    "amplitude_spectrum",
+    "find_peaks",
+]
+
+FloatArray = npt.NDArray[np.float64]
+
+
+def _clean(v: object) -> object:
+    """JSON-ready copy: floats made plain, non-finite floats → None, containers recursed."""
+    if isinstance(v, bool | int | str) or v is None:
+        return v
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, float | np.floating):
+        return float(v) if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple | np.ndarray):
+        return [_clean(x) for x in v]
+    return v
+
+
+def _json_ready(d: dict) -> dict:
+    out = _clean(d)
+    assert isinstance(out, dict)
+    return out
+
+
+def _as_arrays(t: npt.ArrayLike, *signals: npt.ArrayLike) -> list[FloatArray]:
+    ta = np.asarray(t, dtype=float)
+    if ta.ndim != 1 or ta.size < 2:
+        raise ValueError(f"t must be 1-D with at least 2 samples, got shape {ta.shape}")
+    out = [ta]
+    for s in signals:
+        a = np.asarray(s, dtype=float)
+        if a.shape[0] != ta.size:
+            raise ValueError(f"signals must have len(t) = {ta.size} samples, got {a.shape}")
+        out.append(a)
+    return out
+
+
+# --- steps --------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class StepMetrics:
+    """Metrics of a step response. Times from the step instant [s]; angles [rad]."""
+
+    target: float  # [rad] final reference value
+    initial: float  # [rad] value before the step
+    final_value: float  # [rad] mean over the record's tail
+    rise_time: float  # [s] 10 % → 90 % of the move (inf if never reached)
+    settling_time: float  # [s] last exit from the ±band around target (inf if not settled)
+    overshoot: float  # [%] of the move, 0 when none
+    steady_state_error: float  # [rad] target − final_value
+    peak_torque: float  # [N m] max |τ| (nan without torque)
+    peak_tip_deflection: float  # [m] max |w(L)| (nan without deflection)
+    band: float  # [-] settling band as a fraction of the move (0.02)
+
+    @property
+    def settled(self) -> bool:
+        return math.isfinite(self.settling_time)
+
+    def to_dict(self) -> dict:
+        d = _json_ready(asdict(self))
+        d["settled"] = self.settled
+        return d
+
+
+def step_metrics(
+    t: npt.ArrayLike,
+    y: npt.ArrayLike,
+    target: float,
+    *,
+    initial: float | None = None,
+    t_step: float = 0.0,
+    band: float = 0.02,
+    torque: npt.ArrayLike | None = None,
+    tip_deflection: npt.ArrayLike | None = None,
+    tail: float = 0.05,
+) -> StepMetrics:
+    """Step-response metrics of ``y`` [rad] sampled at ``t`` [s] for a step at ``t_step``.
+
+    ``initial`` defaults to the last sample before ``t_step`` (or the first sample). Settling is
+    the last time ``|y − target| > band·|target − initial|`` (measured from ``t_step``); if the
+    record ends outside the band the settling time is ``inf``. ``tail`` is the fraction of the
+    record (at least one sample) averaged for the final value. ``torque`` [N m] and
+    ``tip_deflection`` [m] are optional, for their peaks.
+    """
+    ta, ya = _as_arrays(t, y)
+    if not 0 < band < 1:
+        raise ValueError(f"band must be in (0, 1), got {band}")
+    after = ta >= t_step - 1e-12
+    if not np.any(after):
+        raise ValueError("t_step lies after the record")
+    i0 = int(np.argmax(after))
+    y0 = float(ya[max(i0 - 1, 0)] if i0 > 0 else ya[0]) if initial is None else float(initial)
+    move = float(target) - y0
+    if move == 0.0:
+        raise ValueError("target equals the initial value: no step to measure")
+    sgn = 1.0 if move > 0 else -1.0
+    tt, yy = ta[i0:] - ta[i0] + (ta[i0] - t_step), ya[i0:]
+    # Progress along the move, 0 at the start and 1 at the target.
+    prog = (yy - y0) / move
+
+    def first_crossing(level: float) -> float:
+        idx = np.nonzero(prog >= level)[0]
+        if idx.size == 0:
+            return math.inf
+        k = int(idx[0])
+        if k == 0:
+            return float(tt[0])
+        # Linear interpolation between the samples around the crossing.
+        p0, p1 = prog[k - 1], prog[k]
+        frac = (level - p0) / (p1 - p0) if p1 != p0 else 0.0
+        return float(tt[k - 1] + frac * (tt[k] - tt[k - 1]))
+
+    rise = first_crossing(0.9) - first_crossing(0.1)
+    outside = np.nonzero(np.abs(yy - target) > band * abs(move))[0]
+    if outside.size == 0:
+        settling = float(tt[0])
+    elif outside[-1] == yy.size - 1:
+        settling = math.inf
+    else:
+        settling = float(tt[outside[-1] + 1])
+    n_tail = max(1, int(round(tail * yy.size)))
+    final = float(np.mean(yy[-n_tail:]))
+    peak_excess = float(np.max(sgn * (yy - target)))
+    overshoot = max(0.0, 100.0 * peak_excess / abs(move))
+    peak_tau = math.nan if torque is None else float(np.max(np.abs(_as_arrays(t, torque)[1])))
+    peak_tip = (
+        math.nan
+        if tip_deflection is None
+        else float(np.max(np.abs(_as_arrays(t, tip_deflection)[1])))
+    )
+    return StepMetrics(
+        target=float(target),
+        initial=y0,
+        final_value=final,
+        rise_time=rise,
+        settling_time=settling,
+        overshoot=overshoot,
+        steady_state_error=float(target) - final,
+        peak_torque=peak_tau,
+        peak_tip_deflection=peak_tip,
+        band=band,
+    )
+
+
+# --- tracking -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TrackingMetrics:
+    """Tracking of a periodic reference over the analysed window."""
+
+    rms_error: float  # [rad]
+    max_error: float  # [rad]
+    gain: float  # [-] output/reference amplitude at the fundamental
+    phase_lag: float  # [rad] positive when the output lags
+    time_lag: float  # [s] phase_lag / ω
+    frequency_hz: float  # [Hz] fundamental used
+    method: str  # "harmonic_fit" or "cross_correlation"
+
+    def to_dict(self) -> dict:
+        return _json_ready(asdict(self))
+
+
+def _harmonic_fit(t: FloatArray, x: FloatArray, w: float) -> tuple[float, float]:
+    """Amplitude and phase of x ≈ a·sin(wt + φ) + c (least squares)."""
+    basis = np.column_stack([np.sin(w * t), np.cos(w * t), np.ones_like(t)])
+    (s, c, _), *_ = np.linalg.lstsq(basis, x, rcond=None)
+    return float(math.hypot(s, c)), float(math.atan2(c, s))
+
+
+def tracking_metrics(
+    t: npt.ArrayLike,
+    reference: npt.ArrayLike,
+    y: npt.ArrayLike,
+    *,
+    frequency_hz: float | None = None,
+    t_from: float = 0.0,
+    method: Literal["harmonic_fit", "cross_correlation"] = "harmonic_fit",
+) -> TrackingMetrics:
+    """Tracking error of ``y`` against ``reference`` (both [rad]) from ``t_from`` [s] on.
+
+    The fundamental is ``frequency_hz`` or, when not given, the largest peak of the
+    reference's spectrum. ``method="harmonic_fit"`` fits both signals with a sine at that
+    frequency: the phase lag is the difference of the fitted phases (wrapped to (−π, π]) and
+    the gain the ratio of amplitudes. ``"cross_correlation"`` takes the lag of the peak of the
+    (unbiased) cross-correlation within ± half a period, refined parabolically; it also works
+    for non-sinusoidal periodic references but is biased by a window that is not a whole
+    number of periods.
+    """
+    ta, ra, ya = _as_arrays(t, reference, y)
+    keep = ta >= t_from
+    if np.count_nonzero(keep) < 4:
+        raise ValueError("fewer than 4 samples after t_from")
+    if method not in ("harmonic_fit", "cross_correlation"):
+        raise ValueError(f"method must be 'harmonic_fit' or 'cross_correlation', got {method!r}")
+    ta, ra, ya = ta[keep], ra[keep], ya[keep]
+    err = ra - ya
+    rms = float(np.sqrt(np.mean(err**2)))
+    mx = float(np.max(np.abs(err)))
+    dt = float(np.median(np.diff(ta)))
+    if frequency_hz is None:
+        peaks = find_peaks(amplitude_spectrum(ra, dt, pad=4), n=1, min_hz=1.5 / (ta[-1] - ta[0]))
+        if not peaks:
+            raise ValueError("the reference has no spectral peak: give frequency_hz")
+        f0 = peaks[0].frequency_hz
+    else:
+        if not (math.isfinite(frequency_hz) and frequency_hz > 0):
+            raise ValueError(f"frequency_hz must be > 0, got {frequency_hz}")
+        f0 = float(frequency_hz)
+    w = 2.0 * math.pi * f0
+    if method == "harmonic_fit":
+        ar, pr = _harmonic_fit(ta, ra, w)
+        ay, py = _harmonic_fit(ta, ya, w)
+        lag = (pr - py + math.pi) % (2.0 * math.pi) - math.pi
+        gain = ay / ar if ar > 0 else math.nan
+        return TrackingMetrics(rms, mx, gain, lag, lag / w, f0, "harmonic_fit")
+    from scipy.signal import correlate
+
+    r0, y0 = ra - ra.mean(), ya - ya.mean()
+    lags = np.arange(-r0.size + 1, r0.size)
+    # Unbiased: divide by the overlap, else the finite record pulls the peak towards 0 lag.
+    corr = correlate(y0, r0, mode="full", method="fft") / (r0.size - np.abs(lags))
+    # A periodic signal correlates equally well every period: search within ± half a period.
+    max_lag = min(r0.size // 4, int(0.5 / (f0 * dt)))
+    window = np.abs(lags) <= max_lag
+    k = int(np.argmax(np.where(window, corr, -np.inf)))
+    shift = float(lags[k])
+    if 0 < k < corr.size - 1:
+        c0, c1, c2 = corr[k - 1], corr[k], corr[k + 1]
+        den = c0 - 2.0 * c1 + c2
+        if den != 0:
+            shift += 0.5 * (c0 - c2) / den
+    time_lag = shift * dt
+    gain = float(np.std(y0) / np.std(r0)) if np.std(r0) > 0 else math.nan
+    return TrackingMetrics(rms, mx, gain, w * time_lag, time_lag, f0, "cross_correlation")
+
+
+# --- spectra ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SpectralPeak:
+    frequency_hz: float  # [Hz], refined between bins
+    amplitude: float  # [signal unit] amplitude of the sine at that frequency
+
+    def to_dict(self) -> dict:
+        return _json_ready(asdict(self))
+
+
+@dataclass(frozen=True)
+class Spectrum:
+    """Single-sided amplitude spectrum: a sine of amplitude A shows a peak of height ≈ A."""
+
+    frequencies_hz: FloatArray  # [Hz]
+    amplitude: FloatArray  # [signal unit]
+    dt: float  # [s] sample period of the analysed signal
+
+    def to_dict(self) -> dict:
+        return {
+            "frequencies_hz": self.frequencies_hz.tolist(),
+            "amplitude": self.amplitude.tolist(),
+            "dt": self.dt,
+        }
+
+
+def amplitude_spectrum(
+    x: npt.ArrayLike, dt: float, *, window: str = "hann", detrend: bool = True, pad: int = 1
+) -> Spectrum:
+    """Amplitude spectrum of ``x`` sampled every ``dt`` [s].
+
+    ``window`` is ``"hann"`` (default) or ``"rect"``; the amplitudes are divided by the window's
+    coherent gain. ``detrend`` removes the mean. ``pad`` (≥ 1) zero-pads the record to ``pad``
+    times its length, interpolating the spectrum (it adds no resolution).
+    """
+    a = np.asarray(x, dtype=float)
+    if a.ndim != 1 or a.size < 4:
+        raise ValueError(f"x must be 1-D with at least 4 samples, got shape {a.shape}")
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be finite and > 0, got {dt}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("x must be finite")
+    if not (isinstance(pad, int) and 1 <= pad <= 64):
+        raise ValueError(f"pad must be an integer in [1, 64], got {pad}")
+    if detrend:
+        a = a - a.mean()
+    if window == "hann":
+        w = np.hanning(a.size)
+    elif window == "rect":
+        w = np.ones(a.size)
+    else:
+        raise ValueError(f"window must be 'hann' or 'rect', got {window!r}")
+    n_fft = a.size * pad
+    spec = np.abs(np.fft.rfft(a * w, n=n_fft)) * 2.0 / np.sum(w)
+    spec[0] *= 0.5
+    freqs = np.fft.rfftfreq(n_fft, dt)
+    return Spectrum(freqs, spec, float(dt))
+
+
+def find_peaks(
+    spectrum: Spectrum,
+    n: int = 3,
+    *,
+    min_hz: float = 0.0,
+    max_hz: float | None = None,
+    min_separation_hz: float = 0.0,
+    min_relative_height: float = 1e-3,
+) -> list[SpectralPeak]:
+    """The ``n`` largest local maxima of the spectrum in [min_hz, max_hz], sorted by frequency.
+
+    Peaks lower than ``min_relative_height`` × the largest one are ignored; peaks closer than
+    ``min_separation_hz`` to a larger one are dropped. Each frequency is refined by a parabola
+    through the log-amplitudes of the three bins around the maximum.
+    """
+    f, amp = spectrum.frequencies_hz, spectrum.amplitude
+    hi = f[-1] if max_hz is None else max_hz
+    idx = np.arange(1, f.size - 1)
+    is_max = (amp[idx] > amp[idx - 1]) & (amp[idx] >= amp[idx + 1])
+    cand = idx[is_max & (f[idx] >= min_hz) & (f[idx] <= hi)]
+    if cand.size == 0:
+        return []
+    top = float(np.max(amp[cand]))
+    cand = cand[amp[cand] >= min_relative_height * top]
+    order = cand[np.argsort(amp[cand])[::-1]]
+    chosen: list[int] = []
+    for k in order:
+        if all(abs(f[k] - f[j]) >= min_separation_hz for j in chosen):
+            chosen.append(int(k))
+        if len(chosen) == n:
+            break
+    df = f[1] - f[0]
+    peaks = []
+    for k in chosen:
+        a0, a1, a2 = (math.log(max(amp[j], 1e-300)) for j in (k - 1, k, k + 1))
+        den = a0 - 2.0 * a1 + a2
+        delta = 0.5 * (a0 - a2) / den if den != 0 else 0.0
+        delta = max(-0.5, min(0.5, delta))
+        peak_amp = math.exp(a1 - 0.25 * (a0 - a2) * delta)
+        peaks.append(SpectralPeak(float(f[k] + delta * df), float(peak_amp)))
+    return sorted(peaks, key=lambda p: p.frequency_hz)
