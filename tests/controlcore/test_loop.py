@@ -227,7 +227,7 @@ def test_gain_design_happens_before_the_cycle_and_keeps_states() -> None:
 
     ctrl = make_controller("lqr", model=FlexLinkModel(n_modes=3), q_integral=5.0)
     m = Measurement(strains=np.zeros(3), modal=np.zeros(3), modal_rate=np.zeros(3))
-    m.hub_angle = 0.1
+    m.hub_angle = 0.48  # inside the integral zone, so the integrator moves
     for _ in range(50):
         ctrl.update(m, RefSample(0.5))
     old_gains = ctrl.gains
