@@ -11,7 +11,7 @@ import pytest
 
 from controlcore.loop import ControlLoop, LoopCommandError
 from controlcore.loop_process import LoopProcess
-from controlcore.safety import Mode
+from controlcore.safety import Mode, SafetyLimits
 from controlcore.signals import Reading
 from hw.base import DeviceLostError
 from hw.sim import SimRig
@@ -193,7 +193,10 @@ def test_estop_latches_in_real_time_from_another_thread() -> None:
 
 def test_loop_in_its_own_process_streams_through_shared_memory() -> None:
     factory = functools.partial(SimRig, clock="realtime")
-    proc = LoopProcess(factory, rate_hz=1000.0, spin_s=0.0)
+    # Overrun faults off: this test is about the process boundary, not timing (a loaded CI
+    # machine overruns a sleep-paced loop; bench/bench_loop.py measures timing instead).
+    lenient = SafetyLimits(max_consecutive_overruns=10**6, max_overruns_per_second=10**6)
+    proc = LoopProcess(factory, rate_hz=1000.0, spin_s=0.0, limits=lenient)
     try:
         # A gentle law: this test is about the process boundary, and on a loaded machine a
         # starved real-time sim behaves like a slower sampled loop.
