@@ -1,0 +1,22 @@
+"""The REST and websocket routers, one module per resource; ``routers`` lists them all."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from . import controller, health, lease, model, reference, run, runs, simulate, state, stream
+
+__all__ = ["routers"]
+
+routers: tuple[APIRouter, ...] = (
+    health.router,
+    state.router,
+    controller.router,
+    reference.router,
+    run.router,
+    model.router,
+    runs.router,
+    simulate.router,
+    lease.router,
+    stream.router,
+)

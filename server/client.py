@@ -1,0 +1,374 @@
+"""``LabClient``: drive a FlexLink Lab server from a script, a test or a notebook.
+
+    from server.client import LabClient
+
+    with LabClient("http://127.0.0.1:8000") as lab:
+        lab.acquire_lease("group 3")                       # heartbeats in the background
+        lab.set_controller("strain_feedback", kp=3.0, kv=1.2, g=1.0)
+        run = lab.run_step(1.57, duration_s=3.0)           # recorded arrays, by column
+        print(run.metrics["step_hub_angle"]["settling_time"])
+        for frame in lab.stream(decimate=10, max_frames=50):
+            print(frame.first_sample, frame.column("hub_angle")[-1])
+
+Every endpoint has a typed method returning the response model of ``server.schemas`` (or named
+arrays). Errors raise :class:`LabClientError` carrying the status, the error ``code`` and the
+offending ``field``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import httpx
+import numpy as np
+import numpy.typing as npt
+
+from .schemas import (
+    ControllerInfo,
+    ControllerOut,
+    HealthOut,
+    LeaseInfo,
+    LeaseOut,
+    ModelOut,
+    ModeOut,
+    RunMeta,
+    RunOut,
+    SimulateOut,
+    StateOut,
+)
+
+__all__ = ["LabClient", "LabClientError", "RunData", "StreamFrame"]
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class LabClientError(RuntimeError):
+    """The server refused a call: HTTP ``status``, error ``code``, offending ``field``."""
+
+    def __init__(self, status: int, body: dict[str, Any] | str) -> None:
+        self.status = status
+        self.body = body if isinstance(body, dict) else {"message": body}
+        self.code: str = self.body.get("code", "")
+        self.field: str | None = self.body.get("field")
+        self.holder: str | None = self.body.get("holder")
+        super().__init__(f"{status} {self.code}: {self.body.get('message', body)}")
+
+
+@dataclass
+class RunData:
+    """A recorded run: its metadata and one array per column (SI units)."""
+
+    meta: dict[str, Any]
+    fields: list[str]
+    samples: FloatArray  # (n, len(fields))
+
+    def __getitem__(self, name: str) -> FloatArray:
+        return self.samples[:, self.fields.index(name)]
+
+    @property
+    def t(self) -> FloatArray:
+        return self["t"]
+
+    @property
+    def metrics(self) -> dict[str, Any]:
+        return self.meta.get("metrics") or {}
+
+
+@dataclass
+class StreamFrame:
+    """One websocket frame: ``samples`` rows of ``fields`` starting at loop seq ``first_sample``."""
+
+    seq: int
+    first_sample: int
+    decimate: int
+    fields: list[str]
+    samples: FloatArray
+    received_at: float = field(default=0.0)  # [s] time.monotonic() on arrival
+
+    def column(self, name: str) -> FloatArray:
+        return self.samples[:, self.fields.index(name)]
+
+    @property
+    def sample_seqs(self) -> npt.NDArray[np.int64]:
+        """Loop sequence numbers of the rows."""
+        return self.first_sample + self.decimate * np.arange(self.samples.shape[0])
+
+    @classmethod
+    def parse(cls, text: str | bytes, received_at: float | None = None) -> StreamFrame:
+        d = json.loads(text)
+        rows = d["samples"]
+        try:
+            samples = np.array(rows, dtype=float)
+        except TypeError:  # a null (non-finite) value somewhere
+            samples = np.array([[np.nan if v is None else v for v in r] for r in rows], float)
+        samples = samples.reshape(len(rows), len(d["fields"]))
+        return cls(
+            d["seq"],
+            d["first_sample"],
+            d.get("decimate", 1),
+            d["fields"],
+            samples,
+            time.monotonic() if received_at is None else received_at,
+        )
+
+
+class LabClient:
+    """A typed client for the REST API and the stream of one server."""
+
+    def __init__(self, url: str, *, timeout: float = 10.0, token: str | None = None) -> None:
+        self.url = url.rstrip("/")
+        self._http = httpx.Client(base_url=self.url, timeout=timeout)
+        self.token = token
+        self._heartbeat: threading.Thread | None = None
+        self._heartbeat_stop = threading.Event()
+
+    # --- plumbing ------------------------------------------------------------------------
+    def _headers(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.token}"} if self.token else {}
+
+    def _call(self, method: str, path: str, *, json_body: Any = None, **kw: Any) -> Any:
+        r = self._http.request(method, path, json=json_body, headers=self._headers(), **kw)
+        if r.status_code >= 400:
+            try:
+                body = r.json()
+            except ValueError:
+                body = r.text
+            raise LabClientError(r.status_code, body)
+        if r.headers.get("content-type", "").startswith("application/json"):
+            return r.json()
+        return r.content
+
+    def close(self) -> None:
+        """Stop the heartbeat, give the lease back (if held) and close the connection."""
+        self._stop_heartbeat()
+        if self.token:
+            try:
+                self.release_lease()
+            except (LabClientError, httpx.TransportError):
+                pass
+        self._http.close()
+
+    def __enter__(self) -> LabClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- health and state ----------------------------------------------------------------
+    def health(self) -> HealthOut:
+        return HealthOut.model_validate(self._call("GET", "/api/health"))
+
+    def state(self) -> StateOut:
+        return StateOut.model_validate(self._call("GET", "/api/state"))
+
+    def wait_for_mode(self, *modes: str, timeout: float = 10.0, poll: float = 0.02) -> StateOut:
+        """Poll the state until its mode is one of ``modes``."""
+        deadline = time.monotonic() + timeout
+        while True:
+            state = self.state()
+            if state.mode in modes:
+                return state
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"mode stayed {state.mode} (wanted {modes})")
+            time.sleep(poll)
+
+    # --- lease ---------------------------------------------------------------------------
+    def acquire_lease(self, name: str, *, keep_alive: bool = True) -> LeaseOut:
+        """Take the operator lease; with ``keep_alive`` a thread renews it until ``close()``."""
+        lease = LeaseOut.model_validate(self._call("POST", "/api/lease", json_body={"name": name}))
+        self.token = lease.token
+        if keep_alive:
+            self._start_heartbeat(max(0.2, lease.ttl_s / 3.0))
+        return lease
+
+    def heartbeat(self) -> LeaseInfo:
+        return LeaseInfo.model_validate(self._call("POST", "/api/lease/heartbeat"))
+
+    def lease(self) -> LeaseInfo:
+        return LeaseInfo.model_validate(self._call("GET", "/api/lease"))
+
+    def release_lease(self) -> LeaseInfo:
+        self._stop_heartbeat()
+        info = LeaseInfo.model_validate(self._call("DELETE", "/api/lease"))
+        self.token = None
+        return info
+
+    def revoke_lease(self, lecturer_token: str) -> LeaseInfo:
+        """Revoke whoever holds the lease (needs the lecturer token)."""
+        r = self._http.delete("/api/lease", headers={"Authorization": f"Bearer {lecturer_token}"})
+        if r.status_code >= 400:
+            raise LabClientError(r.status_code, r.json())
+        return LeaseInfo.model_validate(r.json())
+
+    def _start_heartbeat(self, every_s: float) -> None:
+        self._stop_heartbeat()
+        self._heartbeat_stop.clear()
+
+        def beat() -> None:
+            while not self._heartbeat_stop.wait(every_s):
+                try:
+                    self.heartbeat()
+                except (LabClientError, httpx.TransportError):
+                    return
+
+        self._heartbeat = threading.Thread(target=beat, name="lab-heartbeat", daemon=True)
+        self._heartbeat.start()
+
+    def _stop_heartbeat(self) -> None:
+        self._heartbeat_stop.set()
+        if self._heartbeat is not None and self._heartbeat is not threading.current_thread():
+            self._heartbeat.join(timeout=2.0)
+        self._heartbeat = None
+
+    # --- controllers and reference -------------------------------------------------------
+    def controllers(self) -> list[ControllerInfo]:
+        return [ControllerInfo.model_validate(c) for c in self._call("GET", "/api/controllers")]
+
+    def controller(self) -> ControllerOut:
+        return ControllerOut.model_validate(self._call("GET", "/api/controller"))
+
+    def set_controller(self, name: str, **gains: Any) -> ControllerOut:
+        body = {"name": name, "gains": gains}
+        return ControllerOut.model_validate(self._call("PUT", "/api/controller", json_body=body))
+
+    def set_gains(self, **gains: Any) -> ControllerOut:
+        body = {"gains": gains}
+        return ControllerOut.model_validate(
+            self._call("PATCH", "/api/controller/gains", json_body=body)
+        )
+
+    def reference(self) -> dict[str, Any]:
+        return self._call("GET", "/api/reference")
+
+    def set_reference(self, kind: str, **params: Any) -> dict[str, Any]:
+        return self._call("PUT", "/api/reference", json_body={"kind": kind, **params})
+
+    # --- run control ---------------------------------------------------------------------
+    def run(self, duration_s: float | None = None) -> RunOut:
+        body = {"duration_s": duration_s} if duration_s is not None else None
+        return RunOut.model_validate(self._call("POST", "/api/run", json_body=body))
+
+    def stop(self) -> RunOut:
+        return RunOut.model_validate(self._call("POST", "/api/stop"))
+
+    def estop(self) -> ModeOut:
+        return ModeOut.model_validate(self._call("POST", "/api/estop"))
+
+    def reset(self) -> ModeOut:
+        return ModeOut.model_validate(self._call("POST", "/api/reset"))
+
+    # --- model ---------------------------------------------------------------------------
+    def model(self) -> ModelOut:
+        return ModelOut.model_validate(self._call("GET", "/api/model"))
+
+    def set_model(self, **changes: Any) -> ModelOut:
+        return ModelOut.model_validate(self._call("PUT", "/api/model", json_body=changes))
+
+    # --- runs ----------------------------------------------------------------------------
+    def runs(self) -> list[RunMeta]:
+        return [RunMeta.model_validate(m) for m in self._call("GET", "/api/runs")]
+
+    def run_info(self, run_id: int) -> RunMeta:
+        return RunMeta.model_validate(self._call("GET", f"/api/runs/{run_id}"))
+
+    def wait_for_run(self, run_id: int, *, timeout: float = 30.0) -> RunMeta:
+        """Poll until the run's recording is complete (metrics written)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            meta = self.run_info(run_id)
+            if meta.status in ("complete", "interrupted"):
+                return meta
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"run {run_id} still {meta.status}")
+            time.sleep(0.05)
+
+    def run_data(self, run_id: int) -> RunData:
+        """The run's metadata and samples (downloaded CSV parsed into arrays)."""
+        meta = self.run_info(run_id).model_dump()
+        text = self._call("GET", f"/api/runs/{run_id}/data.csv").decode()
+        header, _, body = text.partition("\n")
+        names = header.strip().split(",")
+        if body.strip():
+            samples = np.loadtxt(io.StringIO(body), delimiter=",", ndmin=2)
+        else:
+            samples = np.empty((0, len(names)))
+        return RunData(meta, names, samples)
+
+    def run_step(
+        self,
+        amplitude: float,
+        *,
+        duration_s: float = 3.0,
+        controller: str | None = None,
+        gains: dict[str, Any] | None = None,
+        timeout: float = 60.0,
+        **reference: Any,
+    ) -> RunData:
+        """Step the hub by ``amplitude`` [rad] for ``duration_s`` [s]; returns the recording.
+
+        Takes the lease as "LabClient" if none is held; sets the controller if given.
+        """
+        if not self.token:
+            self.acquire_lease("LabClient")
+        if controller is not None:
+            self.set_controller(controller, **(gains or {}))
+        elif gains:
+            self.set_gains(**gains)
+        self.set_reference("step", amplitude=amplitude, **reference)
+        started = self.run(duration_s)
+        if started.run_id is None:
+            raise LabClientError(500, {"message": "the server did not record the run"})
+        self.wait_for_mode("IDLE", "FAULT", "ESTOP", timeout=duration_s + timeout)
+        self.wait_for_run(started.run_id, timeout=timeout)
+        return self.run_data(started.run_id)
+
+    # --- simulate ------------------------------------------------------------------------
+    def simulate(
+        self,
+        *,
+        duration_s: float = 2.0,
+        controller: dict[str, Any] | None = None,
+        reference: dict[str, Any] | None = None,
+        model: dict[str, Any] | None = None,
+        decimate: int = 1,
+        fields: Sequence[str] | None = None,
+        timeout: float = 120.0,
+    ) -> SimulateOut:
+        """An experiment in virtual time on a copy of the rig (the live rig is untouched)."""
+        body: dict[str, Any] = {"duration_s": duration_s, "decimate": decimate}
+        for key, value in (
+            ("controller", controller),
+            ("reference", reference),
+            ("model", model),
+            ("fields", list(fields) if fields else None),
+        ):
+            if value is not None:
+                body[key] = value
+        return SimulateOut.model_validate(
+            self._call("POST", "/api/simulate", json_body=body, timeout=timeout)
+        )
+
+    # --- stream --------------------------------------------------------------------------
+    def stream(
+        self,
+        *,
+        decimate: int = 1,
+        max_frames: int | None = None,
+        timeout: float = 5.0,
+    ) -> Iterator[StreamFrame]:
+        """Frames of the live stream, as they arrive (stops after ``max_frames`` if given)."""
+        from websockets.sync.client import connect
+
+        ws_url = self.url.replace("http://", "ws://").replace("https://", "wss://")
+        n = 0
+        with connect(f"{ws_url}/api/stream?decimate={int(decimate)}", max_size=None) as ws:
+            while max_frames is None or n < max_frames:
+                text = ws.recv(timeout=timeout)
+                yield StreamFrame.parse(text)
+                n += 1

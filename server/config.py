@@ -1,0 +1,144 @@
+"""Server settings: one pydantic-settings class, environment prefix ``FLEXLAB_``.
+
+Every field can be set from the environment (``FLEXLAB_PORT=8001``,
+``FLEXLAB_BACKEND_OPTIONS='{"port": "/dev/ttyACM0"}'``) or passed to ``Settings(...)``.
+Unsafe combinations are refused when the settings are built, i.e. before anything binds a
+socket: a non-loopback ``host`` needs a ``lecturer_token`` (someone must be able to revoke an
+operator lease in a shared room).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+__all__ = ["Settings", "is_loopback"]
+
+
+def is_loopback(host: str) -> bool:
+    """True for ``localhost`` and loopback addresses (127.0.0.0/8, ::1)."""
+    if host.strip().lower() in ("localhost", "localhost.localdomain"):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+class Settings(BaseSettings):
+    """Everything the server process needs to know at start."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="FLEXLAB_", extra="ignore", validate_default=True, frozen=True
+    )
+
+    host: str = Field("127.0.0.1", description="Address uvicorn binds to.")
+    port: int = Field(8000, ge=0, le=65535, description="HTTP port (0: any free port).")
+    backend: Literal["sim", "serial"] = Field("sim", description="Which rig backend to drive.")
+    backend_options: dict[str, Any] = Field(
+        default_factory=dict,
+        description="Keyword options for hw.make_backend (JSON in the environment).",
+    )
+    data_dir: Path = Field(Path("data/runs"), description="Where runs are recorded.")
+    lecturer_token: SecretStr | None = Field(
+        None, description="Token that may revoke any operator lease (required off loopback)."
+    )
+    lease_ttl_s: float = Field(
+        30.0, gt=0.5, le=3600.0, description="[s] a lease expires this long after a heartbeat."
+    )
+    rate_hz: float = Field(1000.0, gt=0.0, le=10_000.0, description="[Hz] control loop rate.")
+    loop_runner: Literal["process", "thread"] = Field(
+        "process",
+        description="Where the control loop runs: its own process (no other Python thread can "
+        "delay it) or a thread of the server process.",
+    )
+    loop_spin_s: float | None = Field(
+        None,
+        ge=0.0,
+        le=0.01,
+        description="[s] spin this long before each deadline instead of sleeping (default: "
+        "0.3 ms in a loop process, 0 in a thread)",
+    )
+    loop_isolate_cpu: bool = Field(
+        True,
+        description="Give the loop process the last CPU (pinned, raised priority where allowed) "
+        "and keep the server's threads on the others (needs >= 2 CPUs).",
+    )
+    ring_seconds: float = Field(
+        120.0, gt=1.0, le=3600.0, description="[s] history kept in the loop's ring buffer."
+    )
+    viser: bool = Field(True, description="Start the 3D viser scene.")
+    viser_host: str = Field("127.0.0.1", description="Address the viser server binds to.")
+    viser_port: int = Field(8081, ge=0, le=65535, description="Port of the viser server.")
+    max_body_bytes: int = Field(
+        64 * 1024, ge=1024, le=16 * 1024 * 1024, description="[B] larger bodies get 413."
+    )
+    stream_hz: float = Field(
+        50.0, ge=30.0, le=200.0, description="[Hz] frames per second sent to stream clients."
+    )
+    stream_queue_frames: int = Field(
+        16, ge=1, le=1024, description="Frames buffered per client before its oldest is dropped."
+    )
+    send_buffer_bytes: int = Field(
+        128 * 1024,
+        ge=0,
+        le=64 * 1024 * 1024,
+        description="[B] kernel send buffer per connection (0: the OS default, which grows to "
+        "MBs: seconds of stale frames for a stalled stream client before any is dropped)",
+    )
+    stream_max_clients: int = Field(200, ge=1, le=10_000, description="Stream client cap.")
+    scene_hz: float = Field(30.0, gt=0.0, le=120.0, description="[Hz] 3D scene update rate.")
+    simulate_max_duration_s: float = Field(
+        30.0, gt=0.0, le=600.0, description="[s] longest virtual-time experiment accepted."
+    )
+    simulate_timeout_s: float = Field(
+        60.0, gt=0.0, le=3600.0, description="[s] wall-clock budget of one simulation."
+    )
+    simulate_prewarm: bool = Field(
+        True, description="Start the simulation worker process with the server."
+    )
+    simulate_in_process: bool = Field(
+        False,
+        description="Run /api/simulate in the server process instead of a worker process "
+        "(the worker keeps the simulation off the control thread's interpreter lock).",
+    )
+    switch_interval_s: float = Field(
+        0.0005,
+        ge=1e-5,
+        le=0.1,
+        description="[s] interpreter lock switch interval while the control thread runs in "
+        "this process (Python's default 5 ms would let any busy thread delay a cycle by 5 ms)",
+    )
+    web_dir: Path | None = Field(
+        None, description="Static console directory served at / (default: the repo's web/)."
+    )
+    log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
+
+    @field_validator("host", "viser_host")
+    @classmethod
+    def _host_not_empty(cls, v: str) -> str:
+        if not v.strip():
+            raise ValueError("must not be empty")
+        return v.strip()
+
+    @model_validator(mode="after")
+    def _refuse_open_host_without_lecturer(self) -> Settings:
+        token = self.lecturer_token.get_secret_value() if self.lecturer_token else ""
+        if not is_loopback(self.host) and not token:
+            raise ValueError(
+                f"host {self.host!r} is not a loopback address: set FLEXLAB_LECTURER_TOKEN "
+                "so a lecturer can revoke the operator lease"
+            )
+        if token and len(token) < 8:
+            raise ValueError("lecturer_token must be at least 8 characters")
+        return self
+
+    def resolved_web_dir(self) -> Path:
+        """The static console directory (may not exist)."""
+        if self.web_dir is not None:
+            return self.web_dir
+        return Path(__file__).resolve().parent.parent / "web"

@@ -1,0 +1,149 @@
+"""The FastAPI application: ``create_app(settings)`` builds it, ``run_server`` serves it.
+
+The lifespan builds the :class:`~server.lab.Lab` (backend, control thread, recorder, stream,
+lease, 3D scene) before the first request is accepted and closes it when uvicorn stops, which
+always stops a run, writes the safe command and deactivates the backend.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import socket
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+import uvicorn
+from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
+
+from .api import routers
+from .config import Settings
+from .errors import BodyLimitMiddleware, install_error_handlers
+from .lab import SOFTWARE_VERSION, Lab
+from .schemas import union_tags
+
+__all__ = ["create_app", "run_server", "bind_socket"]
+
+log = logging.getLogger("flexlab.server")
+
+DESCRIPTION = """
+The lab server of FlexLink Lab: one process owns the rig (hardware or simulated) and its 1 kHz
+control loop; this API chooses controllers, gains and references, runs and records experiments,
+and streams the live signals.
+
+**Units**: SI everywhere — angles [rad], rates [rad/s], deflections [m], torques [N m],
+times [s], strains dimensionless.
+
+**Access**: anyone may read and may `POST /api/estop`. Every other change needs the operator
+lease: `POST /api/lease` with `{"name": ...}` returns a token; send
+`Authorization: Bearer <token>` and renew it with `POST /api/lease/heartbeat` before `ttl_s`.
+
+**Errors**: `{"code", "message", "field"}` — 401/403 lease, 404 unknown run or name,
+409 wrong mode or lease held, 413 body too large, 422 invalid value (naming the field).
+
+**Live stream**: `WS /api/stream?decimate=N` sends JSON frames
+`{"seq", "first_sample", "decimate", "fields", "samples": [[...], ...]}` at 50 frames/s by
+default; a jump in `seq` is a frame dropped for a slow connection, `first_sample` is the loop
+sequence number of the first row.
+"""
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The app for ``settings`` (default: from the environment, ``FLEXLAB_*``)."""
+    settings = settings if settings is not None else Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        # Built in the event loop's own thread on purpose: a loop process pinned to its own
+        # CPU pins the calling thread to the others, and every thread started later inherits
+        # that (uvicorn's worker threads, the pump, viser, the simulation worker).
+        lab = Lab(settings)
+        try:
+            lab.start()
+            lab.stream.bind(asyncio.get_running_loop())
+            app.state.lab = lab
+            if lab.scene is not None:
+                app.state.viz = lab.scene
+            log.info("lab ready: backend %s at %g Hz", settings.backend, settings.rate_hz)
+            yield
+        finally:
+            await lab.stream.close_all()
+            await asyncio.to_thread(lab.close)
+
+    app = FastAPI(
+        title="FlexLink Lab",
+        version=SOFTWARE_VERSION,
+        description=DESCRIPTION,
+        lifespan=lifespan,
+    )
+    install_error_handlers(app, union_tags=union_tags())
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    for router in routers:
+        app.include_router(router)
+    if settings.viser:
+        try:
+            from . import viz
+        except ImportError as exc:  # the 3D view is optional
+            log.info("no 3D view router: %s", exc)
+        else:
+            app.include_router(viz.router)
+    web_dir = settings.resolved_web_dir()
+    if web_dir.is_dir():
+        app.mount("/", StaticFiles(directory=web_dir, html=True), name="web")
+    return app
+
+
+def bind_socket(host: str, port: int) -> socket.socket:
+    """A listening TCP socket on host:port (IPv6 when the host is an IPv6 address)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((host.strip("[]"), port))
+    sock.listen(2048)
+    sock.set_inheritable(True)
+    return sock
+
+
+def limit_send_buffer(sock: socket.socket, nbytes: int) -> None:
+    """Cap the kernel send buffer; connections accepted from ``sock`` inherit it (Linux).
+
+    Left to itself Linux grows a connection's send buffer to 4 MB — ~10 s of stream frames
+    that a stalled client would get late before its queue here starts dropping. Capped, a slow
+    client drops frames within a fraction of a second and stays close to live.
+    """
+    if nbytes > 0:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, nbytes)
+
+
+def run_server(settings: Settings, *, sockets: list[socket.socket] | None = None) -> None:
+    """Serve the app with uvicorn until interrupted (what ``flexlab serve`` calls).
+
+    ``sockets``: already-listening sockets to serve on instead of binding host:port (tests and
+    benchmarks pass one bound to port 0, so the port is known before the server starts).
+    """
+    config = uvicorn.Config(
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level,
+        lifespan="on",
+        ws_per_message_deflate=False,  # frames are compressed per client: too costly at 50 Hz
+        timeout_graceful_shutdown=5,
+    )
+    if sockets is None:
+        sockets = [bind_socket(settings.host, settings.port)]
+    for sock in sockets:
+        limit_send_buffer(sock, settings.send_buffer_bytes)
+        host, port = sock.getsockname()[:2]
+        shown = f"[{host}]" if ":" in host else host
+        logging.getLogger("uvicorn.error").info(
+            "FlexLink Lab on http://%s:%d (API docs at /docs)", shown, port
+        )
+    server = uvicorn.Server(config)
+    try:
+        server.run(sockets=sockets)
+    except KeyboardInterrupt:  # uvicorn re-raises Ctrl-C after its graceful shutdown
+        pass
+    if getattr(server, "started", True) is False:
+        raise OSError(f"the server did not start on {settings.host}:{settings.port}")

@@ -1,0 +1,376 @@
+"""Request and response models of the REST API: bounds, units and examples in one place.
+
+Families, as in FastAPI's full-stack template: ``*Choice``/``*Update``/``*Request`` come in,
+``*Out``/``*Info`` go out. The gains of each controller are *its own* pydantic model
+(``controlcore.controllers``) and references are ``controlcore.references.ReferenceSpec``, so
+validation, the OpenAPI schema, the web form and the CLI share one definition.
+
+Every float that comes in refuses NaN and ±inf (JSON has neither, but Python's parser accepts
+``NaN``, ``Infinity`` and ``1e400``), and every model refuses unknown fields.
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, create_model
+
+import controlcore.controllers as _controllers_pkg
+from controlcore.controllers.base import controller_classes
+from controlcore.references import ReferenceSpec
+
+__all__ = [
+    "load_controllers",
+    "union_tags",
+    "ErrorBody",
+    "HealthOut",
+    "ControllerInfo",
+    "ControllerChoice",
+    "ControllerOut",
+    "GainsPatch",
+    "ReferenceSpec",
+    "RunRequest",
+    "RunOut",
+    "ModeOut",
+    "StateOut",
+    "ModelUpdate",
+    "ModelOut",
+    "RunMeta",
+    "SimulateRequest",
+    "SimulateOut",
+    "LeaseRequest",
+    "LeaseOut",
+    "LeaseInfo",
+]
+
+
+def load_controllers() -> dict[str, type]:
+    """Import every module of ``controlcore.controllers`` so each law registers itself."""
+    for info in pkgutil.iter_modules(_controllers_pkg.__path__):
+        if not info.name.startswith("_"):
+            importlib.import_module(f"{_controllers_pkg.__name__}.{info.name}")
+    return controller_classes()
+
+
+_CONTROLLERS = load_controllers()
+_REFERENCE_KINDS = (
+    "step", "ramp", "trapezoid", "sine", "square", "chirp", "minimum_jerk", "sampled",
+)  # fmt: skip
+
+
+def union_tags() -> set[str]:
+    """Tags of the discriminated unions (pydantic puts them in error locations)."""
+    return set(_CONTROLLERS) | set(_REFERENCE_KINDS)
+
+
+class _In(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class _Out(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+# --- errors -----------------------------------------------------------------------------
+class ErrorBody(_Out):
+    """Every 4xx/5xx answer."""
+
+    code: str = Field(description="invalid, conflict, not_found, unauthorized, forbidden, ...")
+    message: str
+    field: str | None = Field(None, description="The offending field, dotted (gains.kp).")
+    errors: list[dict[str, Any]] | None = None
+    holder: str | None = Field(None, description="Lease errors: who holds the lease.")
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "code": "invalid",
+                    "message": "gains.kp: Input should be a finite number",
+                    "field": "gains.kp",
+                }
+            ]
+        }
+    )
+
+
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorBody, "description": "The operator lease is needed."},
+    403: {"model": ErrorBody, "description": "The token is not the current lease."},
+    404: {"model": ErrorBody, "description": "No such run, controller or reference kind."},
+    409: {"model": ErrorBody, "description": "Not allowed in the current mode, or lease held."},
+    413: {"model": ErrorBody, "description": "Body over the size limit."},
+    422: {"model": ErrorBody, "description": "A value is out of bounds or malformed."},
+}
+
+
+# --- health -----------------------------------------------------------------------------
+class HealthOut(_Out):
+    status: Literal["ok"] = "ok"
+    version: str = Field(examples=["0.1.0"])
+    backend: str = Field(examples=["sim"])
+    mode: str = Field(examples=["IDLE"])
+    uptime_s: float = Field(description="[s] since the server started")
+
+
+# --- controllers ------------------------------------------------------------------------
+class ControllerInfo(_Out):
+    """A control law and the JSON schema of its gains (units, bounds, defaults)."""
+
+    name: str = Field(examples=["strain_feedback"])
+    description: str
+    gains_schema: dict[str, Any] = Field(description="JSON schema of the gains object")
+    defaults: dict[str, Any] = Field(description="The gains used when none are given")
+
+
+def _camel(name: str) -> str:
+    return "".join(part.capitalize() for part in name.split("_"))
+
+
+def _choice_model(name: str, cls: type) -> type[BaseModel]:
+    gains_cls = cls.Gains
+    return create_model(
+        f"{_camel(name)}Choice",
+        __config__=ConfigDict(extra="forbid", allow_inf_nan=False, title=f"{name}"),
+        __doc__=f"{getattr(cls, 'description', name)}",
+        name=(Literal[name], Field(description="controller name")),  # type: ignore[valid-type]
+        gains=(
+            gains_cls | None,
+            Field(None, description="gains (omitted ones take their defaults)"),
+        ),
+    )
+
+
+_CHOICES = tuple(_choice_model(name, cls) for name, cls in sorted(_CONTROLLERS.items()))
+
+
+def _build_choice_union() -> Any:
+    import functools
+    import operator
+
+    if not _CHOICES:
+        return _GenericChoice
+    union = functools.reduce(operator.or_, _CHOICES)
+    if len(_CHOICES) == 1:
+        return union
+    return Annotated[union, Field(discriminator="name")]
+
+
+class _GenericChoice(_In):
+    name: str = Field(min_length=1, max_length=64)
+    gains: dict[str, Any] | None = None
+
+
+ControllerChoice = _build_choice_union()
+"""A controller and its gains; the gains model depends on ``name``."""
+
+CONTROLLER_EXAMPLE = {"name": "strain_feedback", "gains": {"kp": 3.0, "kv": 1.2, "g": 1.0}}
+
+
+class ControllerOut(_Out):
+    """The controller in use and all its gains."""
+
+    name: str = Field(examples=["strain_feedback"])
+    gains: dict[str, Any] = Field(examples=[{"kp": 3.0, "kv": 1.2, "g": 1.0}])
+
+
+class GainsPatch(_In):
+    """Some gains of the current controller, changed live (the others keep their values)."""
+
+    gains: dict[str, Any] = Field(min_length=1, max_length=64, examples=[{"kp": 2.5}])
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{"gains": {"kp": 2.5}}]})
+
+
+# --- run control ------------------------------------------------------------------------
+class RunRequest(_In):
+    """Start a run; without a duration it runs until stopped."""
+
+    duration_s: float | None = Field(
+        None, gt=0.0, le=3600.0, description="[s] stop by itself after this long", examples=[5.0]
+    )
+
+
+class RunOut(_Out):
+    """The run that just started (or stopped)."""
+
+    mode: str = Field(examples=["RUNNING"])
+    run_id: int | None = Field(None, description="Id under /api/runs (recorded run)")
+    loop_run: dict[str, Any] = Field(
+        default_factory=dict, description="The loop's run record: start_seq, end_seq, duration_s"
+    )
+
+
+class ModeOut(_Out):
+    mode: str = Field(examples=["ESTOP"])
+    reason: str = ""
+
+
+# --- state ------------------------------------------------------------------------------
+class StateOut(_Out):
+    """The latest sample, the supervisor's mode and reason, controller, timing."""
+
+    mode: str = Field(examples=["IDLE"], description="IDLE, RUNNING, FAULT or ESTOP")
+    reason: str = Field("", description="why the mode was entered")
+    sample: dict[str, float | None] | None = Field(
+        None,
+        description="latest sample: t [s], hub_angle [rad], hub_rate [rad/s], tip_deflection "
+        "[m], tip_angle [rad], root_moment [N m], strain_j [-], q_i [m], torque [N m], "
+        "reference [rad], mode, exec_time [s], period_error [s]",
+    )
+    sample_seq: int | None = Field(None, description="loop sequence number of that sample")
+    controller: dict[str, Any]
+    reference: dict[str, Any]
+    timing: dict[str, float | int | None] = Field(
+        description="loop timing: rate_hz, cycles, overruns, period_error_p50/p99/max_s, "
+        "exec_time_p50/p99_s"
+    )
+    run: dict[str, Any] = Field(description="the loop's last run and the recorded run id")
+    transitions: list[dict[str, Any]] = Field(description="recent mode transitions")
+    backend: dict[str, Any]
+    lease: dict[str, Any] | None = None
+    stream: dict[str, int]
+    clock: dict[str, float | None] = Field(
+        description="sample_t [s] of the latest sample and the server's monotonic clock [s] "
+        "read together (lets a client on the same host relate sample times to its clock)"
+    )
+
+
+# --- model ------------------------------------------------------------------------------
+_Ratio = Annotated[float, Field(ge=0.0, lt=0.5)]
+
+
+class ModelUpdate(_In):
+    """Change the simulated rig (sim backend, while not running). Omitted fields keep their
+    values."""
+
+    n_modes: int | None = Field(None, ge=1, le=20, description="flexible modes simulated")
+    payload_mass: float | None = Field(None, ge=0.0, le=2.0, description="[kg] at the tip")
+    payload_inertia: float | None = Field(
+        None, ge=0.0, le=0.05, description="[kg m^2] payload about its centre"
+    )
+    hub_inertia: float | None = Field(None, gt=0.0, le=0.1, description="[kg m^2]")
+    hub_friction: float | None = Field(
+        None, ge=0.0, le=1.0, description="[N m s/rad] viscous hub friction"
+    )
+    damping_ratios: list[_Ratio] | None = Field(
+        None, min_length=1, max_length=20, description="[-] modal damping ratios"
+    )
+    coulomb_friction_nm: float | None = Field(
+        None, ge=0.0, le=1.0, description="[N m] dry friction at the hub"
+    )
+    backlash_rad: float | None = Field(None, ge=0.0, le=0.1, description="[rad] gear play")
+    delay_s: float | None = Field(
+        None, ge=0.0, le=0.05, description="[s] transport delay of the torque"
+    )
+    gauge_noise_v: float | None = Field(
+        None, ge=0.0, le=1.0, description="[V] rms noise on each strain channel"
+    )
+
+    model_config = ConfigDict(
+        json_schema_extra={"examples": [{"n_modes": 4, "payload_mass": 0.1, "backlash_rad": 0.005}]}
+    )
+
+
+class ModelOut(_Out):
+    """The rig as simulated (or as the hardware reports itself) and the design model."""
+
+    backend: str = Field(examples=["sim"])
+    editable: bool = Field(description="PUT /api/model is possible (sim backend)")
+    params: dict[str, Any] = Field(description="FlexLinkParams of the rig, SI")
+    n_modes: int | None = None
+    actuator: dict[str, Any] | None = None
+    gauge_noise_v: float | None = None
+    plant: dict[str, Any] | None = Field(None, description="the simulated plant's summary")
+    design_model: dict[str, Any] = Field(description="what the estimator/controllers assume")
+
+
+# --- runs -------------------------------------------------------------------------------
+class RunMeta(_Out):
+    """A recorded run's metadata (more keys than listed: events, transitions, metrics...)."""
+
+    id: int
+    status: str = Field(description="recording, finishing, complete or interrupted")
+    started_at: float = Field(description="[s] Unix time")
+    ended_at: float | None = None
+    n_samples: int | None = None
+    controller: dict[str, Any] | None = None
+    reference: dict[str, Any] | None = None
+    metrics: dict[str, Any] | None = None
+
+
+# --- simulate ---------------------------------------------------------------------------
+class SimulateRequest(_In):
+    """An experiment in virtual time on a copy of the rig; the live rig is not touched."""
+
+    controller: ControllerChoice | None = Field(  # type: ignore[valid-type]
+        None, description="default: the live controller and gains"
+    )
+    reference: ReferenceSpec | None = Field(None, description="default: the live reference")
+    duration_s: float = Field(
+        2.0, gt=0.0, le=600.0, description="[s] virtual time (capped by the server's setting)"
+    )
+    model: ModelUpdate | None = Field(None, description="changes to the live model's copy")
+    decimate: int = Field(1, ge=1, le=1000, description="keep every N-th sample")
+    fields: list[str] | None = Field(
+        None, min_length=1, max_length=64, description="columns to return (default: all)"
+    )
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "controller": CONTROLLER_EXAMPLE,
+                    "reference": {"kind": "step", "amplitude": 1.57},
+                    "duration_s": 3.0,
+                    "decimate": 10,
+                    "fields": ["t", "hub_angle", "tip_angle", "torque", "reference"],
+                }
+            ]
+        }
+    )
+
+
+class SimulateOut(_Out):
+    """The simulated run: one array per column, final mode, metrics."""
+
+    duration_s: float
+    rate_hz: float
+    decimate: int
+    fields: list[str]
+    signals: dict[str, list[float | None]] = Field(description="column name → samples")
+    mode: str = Field(description="mode at the end (IDLE when the run completed)")
+    reason: str
+    transitions: list[dict[str, Any]]
+    metrics: dict[str, Any]
+    controller: dict[str, Any]
+    reference: dict[str, Any]
+    model: dict[str, Any]
+    wall_time_s: float = Field(description="[s] how long the simulation took")
+
+
+# --- lease ------------------------------------------------------------------------------
+class LeaseRequest(_In):
+    """Ask for the operator lease."""
+
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[^\x00-\x1f]+$", examples=["group 3"])
+
+
+class LeaseOut(_Out):
+    """The lease you hold: send ``Authorization: Bearer <token>`` on every change."""
+
+    token: str
+    holder: str
+    ttl_s: float = Field(description="[s] renew (heartbeat) within this time")
+    expires_in_s: float
+
+
+class LeaseInfo(_Out):
+    """Who holds the lease, if anyone (never the token)."""
+
+    held: bool
+    holder: str | None = None
+    expires_in_s: float | None = None
+    ttl_s: float

@@ -1,0 +1,149 @@
+"""Harness: a real uvicorn serving the real app (real ControlLoop, real SimRig) in a subprocess.
+
+The test binds a loopback socket to port 0 and hands it to the child as a file descriptor, so
+the port is known and race-free; readiness is ``GET /api/health`` answering 200 (polled, not
+slept). Each server gets its own data directory; stopping it sends SIGINT, which runs the
+app's lifespan shutdown (stop, safe command, recordings closed).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import numpy as np
+from websockets.sync.client import connect
+
+from server.client import StreamFrame
+
+SERVE = Path(__file__).with_name("serve_fd.py")
+ROOT = Path(__file__).resolve().parents[2]
+LECTURER_TOKEN = "lecturer-secret-token"
+
+
+@dataclass
+class LiveServer:
+    """A running server process."""
+
+    url: str
+    port: int
+    data_dir: Path
+    proc: subprocess.Popen[bytes]
+    env: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def ws_url(self) -> str:
+        return self.url.replace("http://", "ws://") + "/api/stream"
+
+    def stop(self, timeout: float = 15.0) -> int:
+        """SIGINT (graceful lifespan shutdown), then SIGKILL if it hangs. Returns the code."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        return self.proc.returncode
+
+
+def start_server(data_dir: Path, **settings: str) -> LiveServer:
+    """Start a server with ``FLEXLAB_<KEY>=value`` settings and wait until it is healthy."""
+    data_dir.mkdir(parents=True, exist_ok=True)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind(("127.0.0.1", 0))
+    sock.listen(256)
+    port = sock.getsockname()[1]
+    env = {
+        "FLEXLAB_DATA_DIR": str(data_dir),
+        "FLEXLAB_VISER_PORT": "0",
+        "FLEXLAB_LECTURER_TOKEN": LECTURER_TOKEN,
+        "FLEXLAB_LOG_LEVEL": "warning",
+        "FLEXLAB_SIMULATE_MAX_DURATION_S": "5",
+    }
+    env.update({f"FLEXLAB_{k.upper()}": str(v) for k, v in settings.items()})
+    full_env = {**os.environ, **env, "PYTHONPATH": str(ROOT)}
+    log = open(data_dir / "server.log", "ab")  # noqa: SIM115 - lives as long as the process
+    proc = subprocess.Popen(
+        [sys.executable, str(SERVE), str(sock.fileno())],
+        pass_fds=(sock.fileno(),),
+        env=full_env,
+        cwd=ROOT,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    sock.close()
+    url = f"http://127.0.0.1:{port}"
+    server = LiveServer(url, port, data_dir, proc, env)
+    deadline = time.monotonic() + 30.0
+    with httpx.Client(timeout=1.0) as client:
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError(
+                    f"server exited with {proc.returncode}:\n"
+                    + (data_dir / "server.log").read_text(errors="replace")[-3000:]
+                )
+            try:
+                if client.get(url + "/api/health").status_code == 200:
+                    return server
+            except httpx.TransportError:
+                pass
+            if time.monotonic() > deadline:
+                server.stop()
+                raise RuntimeError("server did not become healthy within 30 s")
+            time.sleep(0.05)
+
+
+class StreamRecorder:
+    """A websocket client in a thread keeping every frame (arrival time included)."""
+
+    def __init__(self, url: str, *, decimate: int = 1) -> None:
+        self.url = f"{url}?decimate={decimate}"
+        self.frames: list[StreamFrame] = []
+        self._stop = threading.Event()
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=self._main, daemon=True)
+
+    def __enter__(self) -> StreamRecorder:
+        self._thread.start()
+        assert self._ready.wait(10), "stream did not connect"
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(10)
+
+    def _main(self) -> None:
+        with connect(self.url, max_size=None) as ws:
+            self._ready.set()
+            while not self._stop.is_set():
+                try:
+                    text = ws.recv(timeout=0.5)
+                except TimeoutError:
+                    continue
+                self.frames.append(StreamFrame.parse(text))
+
+    def wait_for_seq(self, seq: int, timeout: float = 10.0) -> None:
+        """Wait until a frame holding loop sample ``seq`` (or a later one) arrived."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.frames and self.frames[-1].sample_seqs[-1] >= seq:
+                return
+            time.sleep(0.02)
+        raise AssertionError(f"sample {seq} never streamed")
+
+    def samples_by_seq(self) -> dict[int, np.ndarray]:
+        out: dict[int, np.ndarray] = {}
+        for frame in self.frames:
+            for seq, row in zip(frame.sample_seqs, frame.samples, strict=True):
+                out[int(seq)] = row
+        return out

@@ -1,0 +1,147 @@
+"""The whole path a lab session takes, against a real server: lease → controller → reference →
+run → stream → stop → CSV, and the CSV holds exactly the samples the stream delivered."""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+
+import httpx
+import numpy as np
+from server_harness import LiveServer, StreamRecorder
+from websockets.sync.client import connect
+
+from server.client import LabClient
+
+
+def test_full_flow_csv_equals_stream(live: LiveServer, operator: httpx.Client) -> None:
+    """A 1 s run of the rigid PD: every recorded row is the streamed row, bit for bit."""
+    r = operator.put("/api/controller", json={"name": "joint_pd", "gains": {"kp": 1.5, "kd": 0.6}})
+    assert r.status_code == 200, r.text
+    assert r.json()["gains"] == {"kp": 1.5, "kd": 0.6}
+    r = operator.put("/api/reference", json={"kind": "step", "amplitude": 0.3})
+    assert r.status_code == 200, r.text
+    with StreamRecorder(live.ws_url) as stream:
+        r = operator.post("/api/run", json={"duration_s": 1.0})
+        assert r.status_code == 200, r.text
+        started = r.json()
+        run_id = started["run_id"]
+        assert started["mode"] == "RUNNING"
+        meta = _wait_complete(operator, run_id)
+        stream.wait_for_seq(meta["end_seq"])
+    # A run cut short by the supervisor (this shared 2-core machine can starve the loop) must
+    # say so; the recording must hold it faithfully either way.
+    completed = meta["end_reason"] == "run complete"
+    assert completed or meta["faults"], meta["end_reason"]
+    assert meta["controller"]["name"] == "joint_pd"
+    assert meta["reference"]["amplitude"] == 0.3
+    for key in ("model", "backend", "software_version", "loop_timing", "metrics", "faults"):
+        assert key in meta, key
+    csv = operator.get(f"/api/runs/{run_id}/data.csv")
+    assert csv.status_code == 200
+    assert csv.headers["content-type"].startswith("text/csv")
+    header, data = _parse_csv(csv.text)
+    assert header == stream.frames[0].fields
+    start, end = meta["start_seq"], meta["end_seq"]
+    assert data.shape[0] == end - start + 1 == meta["n_samples"]
+    streamed = stream.samples_by_seq()
+    expected = np.array([streamed[s] for s in range(start, end + 1)])
+    # Exact equality: both are the same float64s printed with repr / JSON's shortest form.
+    np.testing.assert_array_equal(data, expected)
+    mode = data[:, header.index("mode")]
+    assert (mode[:-1] == 1).all() and mode[-1] != 1  # RUNNING rows, then the first one after
+    if completed:
+        assert mode[-1] == 0
+        t = data[:, header.index("t")]
+        assert 1.0 - 2e-3 <= t[-2] - t[0] <= 1.0  # 1 s of loop time, from the loop's clock
+
+
+def test_run_stopped_by_operator(live: LiveServer, operator: httpx.Client) -> None:
+    """A run without duration runs until POST /api/stop; its recording ends there."""
+    operator.put("/api/controller", json={"name": "joint_pd"})
+    operator.put(
+        "/api/reference", json={"kind": "sine", "amplitude": 0.2617, "frequency_hz": 0.318}
+    )
+    run_id = operator.post("/api/run").json()["run_id"]
+    time.sleep(0.5)  # let the run last a while (not a synchronisation)
+    r = operator.post("/api/stop")
+    assert r.status_code == 200 and r.json()["mode"] == "IDLE"
+    meta = _wait_complete(operator, run_id)
+    assert meta["end_reason"] == "stop" or meta["faults"], meta["end_reason"]
+    if meta["end_reason"] == "stop":
+        assert meta["n_samples"] > 300
+        assert "tracking_hub_angle" in meta["metrics"]
+
+
+def test_stream_rate_gaps_and_decimation(live: LiveServer) -> None:
+    """≥ 30 frames/s; consecutive frames continue sample numbers; decimation keeps every N-th."""
+    with StreamRecorder(live.ws_url) as full, StreamRecorder(live.ws_url, decimate=10) as dec:
+        time.sleep(1.5)  # the measuring window
+    frames = full.frames[1:]
+    span = frames[-1].received_at - frames[0].received_at
+    assert (len(frames) - 1) / span >= 30.0
+    for a, b in zip(frames, frames[1:], strict=False):
+        assert b.seq == a.seq + 1
+        assert b.first_sample == a.first_sample + a.samples.shape[0]
+    seqs = np.concatenate([f.sample_seqs for f in dec.frames])
+    assert (seqs % 10 == 0).all() and (np.diff(seqs) == 10).all()
+    assert dec.frames[0].fields[0] == "t"
+
+
+def test_slow_client_loses_frames_not_the_others(live: LiveServer) -> None:
+    """A client that stops reading only loses its own frames; a reading client loses none."""
+    sock = socket.create_connection(("127.0.0.1", live.port))
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 65536)
+    ws_slow = connect(live.ws_url, sock=sock, max_size=None, max_queue=1)
+    try:
+        with StreamRecorder(live.ws_url) as fast:
+            time.sleep(4.0)  # the slow client reads nothing meanwhile
+            slow_frames = []
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline:
+                try:
+                    slow_frames.append(json.loads(ws_slow.recv(timeout=0.5)))
+                except TimeoutError:
+                    break
+                if len(slow_frames) > 400:
+                    break
+    finally:
+        ws_slow.close()
+    gaps = [b["seq"] - a["seq"] for a, b in zip(slow_frames, slow_frames[1:], strict=False)]
+    assert max(gaps) > 1, "the stalled client should have lost frames"
+    fast_seqs = [f.seq for f in fast.frames]
+    assert np.all(np.diff(fast_seqs) == 1), "the reading client must lose nothing"
+    assert len(fast.frames) >= 30 * 3.5
+
+
+def test_lab_client_run_step_and_stream(live: LiveServer) -> None:
+    """LabClient.run_step returns the recorded arrays; the stream iterator yields frames."""
+    with LabClient(live.url) as client:
+        client.revoke_lease("lecturer-secret-token")
+        client.acquire_lease("notebook")
+        client.reset()
+        run = client.run_step(0.3, duration_s=0.5, controller="joint_pd", gains={"kp": 2.0})
+        assert run.meta["status"] == "complete"
+        assert run.meta["controller"]["gains"]["kp"] == 2.0
+        assert run["hub_angle"].shape == run.t.shape
+        assert run["reference"][-2] == 0.3
+        frames = list(client.stream(decimate=5, max_frames=3))
+        assert [f.decimate for f in frames] == [5, 5, 5]
+        assert client.state().mode == "IDLE"
+
+
+def _wait_complete(client: httpx.Client, run_id: int, timeout: float = 15.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        meta = client.get(f"/api/runs/{run_id}").json()
+        if meta["status"] == "complete":
+            return meta
+        time.sleep(0.05)
+    raise AssertionError(f"run {run_id} not complete: {meta}")
+
+
+def _parse_csv(text: str) -> tuple[list[str], np.ndarray]:
+    header, _, body = text.partition("\n")
+    rows = [[float(v) for v in line.split(",")] for line in body.splitlines() if line]
+    return header.split(","), np.array(rows)

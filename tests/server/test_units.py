@@ -1,0 +1,107 @@
+"""The server's small parts without a server: settings, lease rules on a fake clock, frame
+encoding, recorder recovery."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from server.config import Settings, is_loopback
+from server.lease import LeaseError, LeaseManager
+from server.recorder import RunRecorder, load_csv
+from server.stream import encode_frame_body
+
+
+@pytest.mark.parametrize("host", ["0.0.0.0", "192.168.1.20", "lab.example.org", "::"])
+def test_open_host_needs_a_lecturer_token(host: str) -> None:
+    with pytest.raises(ValidationError, match="LECTURER_TOKEN"):
+        Settings(host=host)
+    assert Settings(host=host, lecturer_token="a-long-enough-secret").host == host
+
+
+@pytest.mark.parametrize("host", ["127.0.0.1", "127.0.1.1", "localhost", "::1"])
+def test_loopback_hosts_need_no_token(host: str) -> None:
+    assert is_loopback(host)
+    assert Settings(host=host).lecturer_token is None
+
+
+def test_settings_from_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FLEXLAB_PORT", "8123")
+    monkeypatch.setenv("FLEXLAB_BACKEND_OPTIONS", '{"n_modes": 4}')
+    monkeypatch.setenv("FLEXLAB_LEASE_TTL_S", "12.5")
+    s = Settings()
+    assert (s.port, s.backend_options, s.lease_ttl_s) == (8123, {"n_modes": 4}, 12.5)
+    monkeypatch.setenv("FLEXLAB_RATE_HZ", "nan")
+    with pytest.raises(ValidationError):
+        Settings()
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_lease_rules_on_a_fake_clock() -> None:
+    clock = FakeClock()
+    leases = LeaseManager(10.0, lecturer_token="lecturer-token", clock=clock)
+    token, lease = leases.acquire("alice")
+    assert lease.holder == "alice" and leases.require(token) == "alice"
+    with pytest.raises(LeaseError) as err:
+        leases.acquire("bob")
+    assert err.value.code == "conflict" and err.value.holder == "alice"
+    with pytest.raises(LeaseError) as err:
+        leases.require(None)
+    assert err.value.code == "unauthorized" and err.value.holder == "alice"
+    with pytest.raises(LeaseError) as err:
+        leases.require("guess")
+    assert err.value.code == "forbidden"
+    clock.now += 9.0
+    leases.heartbeat(token)  # renewed: 10 s from now
+    clock.now += 9.0
+    assert leases.require(token) == "alice"
+    clock.now += 1.0  # 10 s since the heartbeat: expired
+    assert leases.current() is None
+    with pytest.raises(LeaseError):
+        leases.require(token)
+    token_b, _ = leases.acquire("bob")
+    assert leases.release("lecturer-token") == "bob"
+    with pytest.raises(LeaseError):
+        leases.require(token_b)
+
+
+def test_frames_decimate_on_sample_numbers() -> None:
+    rows = np.arange(40.0).reshape(10, 4)
+    rows[3, 1] = np.nan
+    body = encode_frame_body(json.dumps(["a", "b", "c", "d"]), rows, 98, 4)
+    assert body is not None
+    frame = json.loads('{"seq": 1' + body)
+    assert frame["first_sample"] == 100  # 98, 99 are not multiples of 4
+    assert [r[0] for r in frame["samples"]] == [8.0, 24.0]  # samples 100 and 104
+    full = json.loads('{"seq": 1' + encode_frame_body('["a","b","c","d"]', rows, 98, 1))
+    assert full["samples"][3][1] is None  # NaN travels as null
+    assert encode_frame_body("[]", rows[:1], 5, 4) is None  # nothing to send
+
+
+def test_recorder_marks_a_cut_run_interrupted(tmp_path: Path) -> None:
+    fields = ["t", "mode"]
+    rec = RunRecorder(tmp_path, fields)
+    run_id = rec.start({"start_seq": 10, "reference": {"kind": "step", "amplitude": 0.1}})
+    rec.append(np.array([[0.0, 1.0], [0.001, 1.0]]), 10)
+    rec.append(np.array([[0.001, 1.0], [0.002, 1.0]]), 11)  # overlap: only the new row kept
+    with open(tmp_path / f"run-{run_id:06d}" / "samples.csv", "a") as f:
+        f.write("0.003,1")  # half a line, as a crash would leave it
+    # A new process finds the run still "recording".
+    again = RunRecorder(tmp_path, fields)
+    meta = again.get(run_id)
+    assert meta["status"] == "interrupted" and meta["n_samples"] == 4
+    header, data = load_csv(again.csv_path(run_id))
+    assert header == fields
+    np.testing.assert_array_equal(data[:3, 0], [0.0, 0.001, 0.002])
+    assert again.start({"start_seq": 0}) == run_id + 1
