@@ -125,7 +125,10 @@ class ControlLoop:
         Seconds of samples the ring buffer keeps.
     spin_s:
         Real-time mode: spin (instead of sleeping) for the last ``spin_s`` seconds before each
-        deadline. 0 in a process shared with other Python threads; ~2e-4 in a loop process.
+        deadline. 0 in a process shared with other Python threads; ~3e-4 in a loop process.
+    estop_flag:
+        Optional shared flag (``.value``) checked at the top of every cycle: a nonzero value
+        e-stops in that cycle without going through the command queue.
     """
 
     def __init__(
@@ -141,6 +144,7 @@ class ControlLoop:
         shared_ring: bool = False,
         controller: dict[str, Any] | None = None,
         reference: dict[str, Any] | None = None,
+        estop_flag: Any = None,
     ) -> None:
         if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 20_000.0):
             raise ValueError(f"rate_hz must be in [1, 20000], got {rate_hz}")
@@ -148,6 +152,8 @@ class ControlLoop:
         self.dt = 1.0 / self.rate_hz
         self.virtual_time = virtual_time
         self.spin_s = float(spin_s)
+        #: an object with an int ``.value`` (e.g. multiprocessing.Value): nonzero → e-stop
+        self._estop_flag = estop_flag
         self.backend = backend
         if backend.state.value == "unconfigured":
             backend.configure()
@@ -435,8 +441,13 @@ class ControlLoop:
                 except Exception as exc:  # noqa: BLE001
                     self._backend_error = str(exc)
 
-    def _cycle(self, period_error: float) -> None:
-        """One cycle at loop time self._t. Real-time path."""
+    def _cycle(self, period_error: float, started: float) -> None:
+        """One cycle at loop time self._t; ``started`` is its perf_counter start. Real-time path."""
+        flag = self._estop_flag
+        if flag is not None and flag.value:
+            # Out-of-band e-stop (set by another process without waiting for a command slot).
+            flag.value = 0
+            self.supervisor.estop(self._t, "emergency stop")
         self._apply_commands()
         sup = self.supervisor
         t = self._t
@@ -527,7 +538,7 @@ class ControlLoop:
         clock = time.perf_counter
         for _ in range(n):
             start = clock()
-            self._cycle(0.0)
+            self._cycle(0.0, start)
             self.backend.advance(self.dt)
             self._finish_cycle(clock() - start, 0.0, False)
             self._t += self.dt
@@ -559,7 +570,7 @@ class ControlLoop:
                 start = clock()
                 period_error = start - next_deadline
                 self._t = next_deadline - t0 - period
-                self._cycle(period_error)
+                self._cycle(period_error, time.perf_counter())
                 end = clock()
                 next_deadline += period
                 overran = end > next_deadline

@@ -19,6 +19,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import threading
+import time
 import traceback
 from collections.abc import Callable
 from typing import Any
@@ -27,6 +28,7 @@ from .loop import ControlLoop, LoopCommandError
 from .model import FlexLinkModel
 from .params import FlexLinkParams
 from .ring import SampleRing
+from .safety import Mode
 from .signals import SampleLayout
 
 __all__ = ["LoopProcess"]
@@ -34,7 +36,9 @@ __all__ = ["LoopProcess"]
 _CTX = mp.get_context("spawn")  # fork is unsafe beside uvicorn's and viser's threads
 
 
-def _child_main(conn, backend_factory, loop_kwargs: dict[str, Any], cpu: int | None) -> None:
+def _child_main(
+    conn, backend_factory, loop_kwargs: dict[str, Any], cpu: int | None, estop_flag: Any
+) -> None:
     """The loop process: build backend + loop, then serve commands until told to stop."""
     if cpu is not None:
         # A core of its own, and a higher weight than the server's threads (needs root;
@@ -49,7 +53,7 @@ def _child_main(conn, backend_factory, loop_kwargs: dict[str, Any], cpu: int | N
             pass
     try:
         backend = backend_factory()
-        loop = ControlLoop(backend, shared_ring=True, **loop_kwargs)
+        loop = ControlLoop(backend, shared_ring=True, estop_flag=estop_flag, **loop_kwargs)
     except Exception as exc:  # noqa: BLE001 - reported to the parent
         conn.send(("fatal", f"{type(exc).__name__}: {exc}"))
         return
@@ -74,9 +78,9 @@ def _child_main(conn, backend_factory, loop_kwargs: dict[str, Any], cpu: int | N
                 msg = conn.recv()
             except (EOFError, OSError):
                 break  # parent gone: leave the rig safe
-            method, args, kwargs = msg
+            req, method, args, kwargs = msg
             if method == "shutdown":
-                conn.send(("ok", None))
+                conn.send((req, "ok", None))
                 break
             try:
                 if method == "replace_backend":
@@ -86,11 +90,11 @@ def _child_main(conn, backend_factory, loop_kwargs: dict[str, Any], cpu: int | N
                     result["params"] = params.to_dict() if params is not None else None
                 else:
                     result = getattr(loop, method)(*args, **kwargs)
-                conn.send(("ok", result))
+                conn.send((req, "ok", result))
             except LoopCommandError as exc:
-                conn.send(("cmd_error", (exc.code, exc.message, exc.field)))
+                conn.send((req, "cmd_error", (exc.code, exc.message, exc.field)))
             except Exception as exc:  # noqa: BLE001
-                conn.send(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
+                conn.send((req, "error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
     finally:
         loop.shutdown()
         loop.ring.close()
@@ -131,6 +135,9 @@ class LoopProcess:
         self._conn: Any = None
         self.ring: SampleRing | None = None
         self._dead_reason = ""
+        self._request = 0
+        # E-stop bypasses the pipe: the child's loop checks this flag at every cycle start.
+        self._estop_flag = _CTX.Value("i", 0, lock=False)
         self._cpu: int | None = None
         cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
         if isolate_cpu and len(cpus) >= 2:
@@ -144,7 +151,7 @@ class LoopProcess:
         parent, child = _CTX.Pipe()
         proc = _CTX.Process(
             target=_child_main,
-            args=(child, self._factory, self._kwargs, self._cpu),
+            args=(child, self._factory, self._kwargs, self._cpu, self._estop_flag),
             name="flexlab-loop",
             daemon=True,
         )
@@ -180,11 +187,18 @@ class LoopProcess:
             if not self.alive:
                 self._dead_reason = self._dead_reason or "the control loop process died"
                 raise LoopCommandError("conflict", self._dead_reason)
+            self._request += 1
+            req = self._request
             try:
-                self._conn.send((method, args, kwargs))
-                if not self._conn.poll(timeout_s):
-                    raise LoopCommandError("conflict", "the control loop process did not answer")
-                kind, payload = self._conn.recv()
+                self._conn.send((req, method, args, kwargs))
+                while True:
+                    if not self._conn.poll(timeout_s):
+                        raise LoopCommandError(
+                            "conflict", "the control loop process did not answer"
+                        )
+                    got, kind, payload = self._conn.recv()
+                    if got == req:
+                        break  # older replies (from calls that timed out) are dropped
             except (EOFError, OSError, BrokenPipeError) as exc:
                 self._dead_reason = f"the control loop process died ({exc})"
                 raise LoopCommandError("conflict", self._dead_reason) from exc
@@ -211,13 +225,25 @@ class LoopProcess:
     def stop(self) -> dict[str, Any]:
         return self._call("stop")
 
-    def estop(self) -> dict[str, Any]:
-        """Always succeeds: if the child does not answer, it is killed (safe by watchdog)."""
-        try:
-            return self._call("estop", timeout_s=0.5)
-        except (LoopCommandError, RuntimeError):
-            self.kill("emergency stop: loop process unresponsive, killed")
-            return {"mode": "ESTOP"}
+    def estop(self, timeout_s: float = 0.5) -> dict[str, Any]:
+        """Always succeeds, without waiting behind other commands.
+
+        Raises the shared e-stop flag, which the loop applies at its next cycle start, and
+        waits for a sample in ESTOP. If none comes within ``timeout_s`` the child is killed
+        (the device's own watchdog then zeroes the output).
+        """
+        if not self.alive:
+            return {"mode": "ESTOP", "loop": "not running"}
+        self._estop_flag.value = 1
+        mode_col = self.layout.index["mode"]
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            row = self.ring.latest() if self.ring is not None else None
+            if row is not None and int(row[mode_col]) == int(Mode.ESTOP):
+                return {"mode": "ESTOP"}
+            time.sleep(2e-4)  # bounded poll of shared memory, a fraction of a loop period
+        self.kill("emergency stop: loop process unresponsive, killed")
+        return {"mode": "ESTOP", "killed": True}
 
     def reset(self) -> dict[str, Any]:
         """FAULT/ESTOP → IDLE; starts a new loop process if the old one died."""

@@ -252,3 +252,42 @@ def test_gain_design_happens_before_the_cycle_and_keeps_states() -> None:
     assert ctrl._z == integral and ctrl._xy is filter_state
     with pytest.raises(Exception, match="q_theta"):
         ctrl.prepare_gains(q_theta=-1.0)
+
+
+def _slow_rig(delay_s: float) -> SimRig:
+    """A factory that keeps the loop process's command thread busy (picklable, top level)."""
+    import time
+
+    time.sleep(delay_s)  # stands for a slow device open; the test waits on events, not this
+    return SimRig(clock="realtime")
+
+
+def test_estop_does_not_wait_behind_a_slow_command() -> None:
+    lenient = SafetyLimits(max_consecutive_overruns=10**6, max_overruns_per_second=10**6)
+    proc = LoopProcess(
+        functools.partial(SimRig, clock="realtime"), rate_hz=1000.0, spin_s=0.0, limits=lenient
+    )
+    try:
+        proc.set_controller("joint_pd", {"kp": 1.0, "kd": 0.6})
+        proc.run()
+        busy = threading.Event()
+        done = threading.Event()
+
+        def slow_command() -> None:
+            busy.set()
+            try:
+                proc.replace_backend(functools.partial(_slow_rig, 3.0))
+            except LoopCommandError:
+                pass  # refused while RUNNING/ESTOP, after the slow factory returned
+            done.set()
+
+        threading.Thread(target=slow_command, daemon=True).start()
+        busy.wait(5)
+        result = proc.estop()
+        assert result == {"mode": "ESTOP"}  # not killed: the loop itself applied it
+        assert not done.is_set()  # ...while the slow command was still in progress
+        assert proc.alive
+        done.wait(30)
+        assert proc.status()["mode"] == "ESTOP"
+    finally:
+        proc.shutdown()
