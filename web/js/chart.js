@@ -1,0 +1,548 @@
+// Canvas charts: live strip charts over a shared sample ring, and static x–y plots.
+//
+// Strip charts draw every sample honestly: when there are more samples than pixel columns each
+// column is drawn as the vertical span [min, max] of its samples, so a 45 Hz oscillation in a
+// 10 s window shows as its envelope instead of aliasing away.
+
+const DPR_MAX = 2;
+
+/** Ticks at 1, 2, 5 × 10^k covering [lo, hi], about `count` of them. */
+export function niceTicks(lo, hi, count = 5) {
+  if (!(hi > lo)) return [lo];
+  const raw = (hi - lo) / Math.max(1, count);
+  const mag = 10 ** Math.floor(Math.log10(raw));
+  const step = [1, 2, 2.5, 5, 10].map((m) => m * mag).find((s) => s >= raw) ?? 10 * mag;
+  const out = [];
+  for (let v = Math.ceil(lo / step) * step; v <= hi + step * 1e-9; v += step) {
+    out.push(Math.abs(v) < step * 1e-9 ? 0 : v);
+  }
+  return out;
+}
+
+export function formatTick(v, span) {
+  const digits = span >= 50 ? 0 : span >= 5 ? 1 : span >= 0.5 ? 2 : span >= 0.05 ? 3 : 4;
+  return v.toFixed(Math.max(0, Math.min(6, digits)));
+}
+
+/** Fixed-capacity column store of stream samples (one Float64Array per field). */
+export class SampleRing {
+  constructor(capacity = 16384) {
+    this.capacity = capacity;
+    this.fields = [];
+    this.cols = new Map();
+    this.start = 0;
+    this.length = 0;
+    this.version = 0;
+  }
+
+  setFields(fields) {
+    if (this.fields.length === fields.length && this.fields.every((f, i) => f === fields[i])) return;
+    this.fields = [...fields];
+    this.cols = new Map(fields.map((f) => [f, new Float64Array(this.capacity)]));
+    this.clear();
+  }
+
+  clear() {
+    this.start = 0;
+    this.length = 0;
+    this.version += 1;
+  }
+
+  /** Append rows (arrays ordered as `fields`). */
+  push(rows) {
+    if (!rows.length) return;
+    const cols = this.fields.map((f) => this.cols.get(f));
+    const tIdx = this.fields.indexOf("t");
+    for (const row of rows) {
+      if (tIdx >= 0 && this.length > 0 && row[tIdx] < this.last("t")) this.clear();
+      const slot = (this.start + this.length) % this.capacity;
+      for (let j = 0; j < cols.length; j++) cols[j][slot] = row[j];
+      if (this.length < this.capacity) this.length += 1;
+      else this.start = (this.start + 1) % this.capacity;
+    }
+    this.version += 1;
+  }
+
+  get(field, i) {
+    return this.cols.get(field)[(this.start + i) % this.capacity];
+  }
+
+  last(field) {
+    if (!this.length || !this.cols.has(field)) return NaN;
+    return this.get(field, this.length - 1);
+  }
+
+  first(field) {
+    if (!this.length || !this.cols.has(field)) return NaN;
+    return this.get(field, 0);
+  }
+
+  /** First logical index with t >= value (binary search; t is non-decreasing). */
+  lowerBound(value) {
+    let lo = 0;
+    let hi = this.length;
+    const col = this.cols.get("t");
+    while (lo < hi) {
+      const mid = (lo + hi) >> 1;
+      if (col[(this.start + mid) % this.capacity] < value) lo = mid + 1;
+      else hi = mid;
+    }
+    return lo;
+  }
+
+  /** A deep copy (used to freeze the charts on pause). */
+  clone() {
+    const c = new SampleRing(this.capacity);
+    c.fields = [...this.fields];
+    c.cols = new Map([...this.cols].map(([k, v]) => [k, v.slice()]));
+    c.start = this.start;
+    c.length = this.length;
+    return c;
+  }
+}
+
+/** Base: a canvas sized to its CSS box, with plot margins and axis drawing. */
+class CanvasPlot {
+  constructor(canvas, opts = {}) {
+    this.canvas = canvas;
+    this.ctx = canvas.getContext("2d");
+    this.margin = { left: 64, right: 12, top: 30, bottom: 26, ...(opts.margin || {}) };
+    this.title = opts.title || "";
+    this.unit = opts.unit || "";
+    this.font = opts.font || "15px system-ui, 'DejaVu Sans', sans-serif";
+    this.smallFont = opts.smallFont || "13px system-ui, 'DejaVu Sans', sans-serif";
+    this.width = 0;
+    this.height = 0;
+  }
+
+  resize() {
+    const rect = this.canvas.getBoundingClientRect();
+    const dpr = Math.min(window.devicePixelRatio || 1, DPR_MAX);
+    const w = Math.max(50, Math.round(rect.width));
+    const h = Math.max(50, Math.round(rect.height));
+    if (w !== this.width || h !== this.height || this.canvas.width !== Math.round(w * dpr)) {
+      this.width = w;
+      this.height = h;
+      this.canvas.width = Math.round(w * dpr);
+      this.canvas.height = Math.round(h * dpr);
+    }
+    this.ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+  }
+
+  get plotRect() {
+    const m = this.margin;
+    return { x: m.left, y: m.top, w: this.width - m.left - m.right, h: this.height - m.top - m.bottom };
+  }
+
+  drawFrame(x0, x1, y0, y1, { xLabel = "", hlines = [], vlines = [] } = {}) {
+    const ctx = this.ctx;
+    const r = this.plotRect;
+    ctx.clearRect(0, 0, this.width, this.height);
+    ctx.fillStyle = "#ffffff";
+    ctx.fillRect(r.x, r.y, r.w, r.h);
+    ctx.font = this.smallFont;
+    ctx.lineWidth = 1;
+    // Grid and y ticks.
+    ctx.textAlign = "right";
+    ctx.textBaseline = "middle";
+    for (const v of niceTicks(y0, y1, Math.max(2, Math.floor(r.h / 40)))) {
+      const y = this.yPix(v, y0, y1);
+      ctx.strokeStyle = v === 0 ? "#9aa3ad" : "#e3e7eb";
+      ctx.beginPath();
+      ctx.moveTo(r.x, y);
+      ctx.lineTo(r.x + r.w, y);
+      ctx.stroke();
+      ctx.fillStyle = "#30363d";
+      ctx.fillText(formatTick(v, y1 - y0), r.x - 6, y);
+    }
+    ctx.textAlign = "center";
+    ctx.textBaseline = "top";
+    for (const v of niceTicks(x0, x1, Math.max(2, Math.floor(r.w / 90)))) {
+      const x = this.xPix(v, x0, x1);
+      ctx.strokeStyle = "#eef1f4";
+      ctx.beginPath();
+      ctx.moveTo(x, r.y);
+      ctx.lineTo(x, r.y + r.h);
+      ctx.stroke();
+      ctx.fillStyle = "#30363d";
+      ctx.fillText(formatTick(v, x1 - x0), x, r.y + r.h + 4);
+    }
+    if (xLabel) {
+      ctx.fillStyle = "#57606a";
+      if (this.margin.bottom >= 38) {
+        // Room below the tick labels: centred there.
+        ctx.textAlign = "center";
+        ctx.fillText(xLabel, r.x + r.w / 2, r.y + r.h + 22);
+      } else {
+        // Under the y tick labels, left of the first x tick.
+        ctx.textAlign = "right";
+        ctx.fillText(xLabel, r.x - 6, r.y + r.h + 4);
+      }
+    }
+    for (const line of hlines) {
+      if (!(line.y >= y0 && line.y <= y1)) continue;
+      const y = this.yPix(line.y, y0, y1);
+      ctx.save();
+      ctx.strokeStyle = line.color || "#b42318";
+      ctx.setLineDash(line.dash || [6, 4]);
+      ctx.lineWidth = 1.5;
+      ctx.beginPath();
+      ctx.moveTo(r.x, y);
+      ctx.lineTo(r.x + r.w, y);
+      ctx.stroke();
+      if (line.label) {
+        ctx.fillStyle = line.color || "#b42318";
+        ctx.textAlign = "right";
+        ctx.textBaseline = line.y >= 0 ? "top" : "bottom";
+        ctx.fillText(line.label, r.x + r.w - 4, y + (line.y >= 0 ? 2 : -2));
+      }
+      ctx.restore();
+    }
+    for (const line of vlines) {
+      if (!(line.x >= x0 && line.x <= x1)) continue;
+      const x = this.xPix(line.x, x0, x1);
+      ctx.save();
+      ctx.strokeStyle = line.color || "#6e7781";
+      ctx.setLineDash(line.dash || [4, 4]);
+      ctx.beginPath();
+      ctx.moveTo(x, r.y);
+      ctx.lineTo(x, r.y + r.h);
+      ctx.stroke();
+      if (line.label) {
+        ctx.fillStyle = line.color || "#6e7781";
+        ctx.textAlign = "left";
+        ctx.textBaseline = "top";
+        ctx.fillText(line.label, x + 3, r.y + 2);
+      }
+      ctx.restore();
+    }
+    ctx.strokeStyle = "#8c959f";
+    ctx.strokeRect(r.x + 0.5, r.y + 0.5, r.w - 1, r.h - 1);
+    // Title and unit.
+    ctx.font = `600 ${this.font}`;
+    ctx.fillStyle = "#1f2328";
+    ctx.textAlign = "left";
+    ctx.textBaseline = "alphabetic";
+    ctx.fillText(this.title, r.x, r.y - 9);
+    if (this.unit) {
+      const tw = ctx.measureText(this.title).width;
+      ctx.font = this.smallFont;
+      ctx.fillStyle = "#57606a";
+      ctx.fillText(`[${this.unit}]`, r.x + tw + 8, r.y - 9);
+    }
+  }
+
+  xPix(v, x0, x1) {
+    const r = this.plotRect;
+    return r.x + ((v - x0) / (x1 - x0)) * r.w;
+  }
+
+  yPix(v, y0, y1) {
+    const r = this.plotRect;
+    return r.y + r.h - ((v - y0) / (y1 - y0)) * r.h;
+  }
+
+  drawLegend(entries) {
+    const ctx = this.ctx;
+    const r = this.plotRect;
+    ctx.font = this.smallFont;
+    ctx.textBaseline = "alphabetic";
+    ctx.textAlign = "left";
+    let x = r.x + r.w;
+    // Right-aligned along the title line.
+    for (let i = entries.length - 1; i >= 0; i--) {
+      const e = entries[i];
+      const text = e.value === undefined ? e.label : `${e.label} ${e.value}`;
+      const w = ctx.measureText(text).width;
+      x -= w;
+      ctx.fillStyle = "#1f2328";
+      ctx.fillText(text, x, r.y - 9);
+      x -= 20;
+      ctx.strokeStyle = e.color;
+      ctx.lineWidth = 3;
+      ctx.setLineDash(e.dash || []);
+      ctx.beginPath();
+      ctx.moveTo(x, r.y - 14);
+      ctx.lineTo(x + 15, r.y - 14);
+      ctx.stroke();
+      ctx.setLineDash([]);
+      x -= 14;
+    }
+  }
+}
+
+/** Y range with hysteresis: grows at once, shrinks only when the data uses < 40 % of it. */
+class AutoRange {
+  constructor(minSpan) {
+    this.minSpan = minSpan;
+    this.lo = -minSpan / 2;
+    this.hi = minSpan / 2;
+  }
+
+  fit(lo, hi) {
+    if (!Number.isFinite(lo) || !Number.isFinite(hi)) return [this.lo, this.hi];
+    let span = Math.max(hi - lo, this.minSpan);
+    const mid = (hi + lo) / 2;
+    const want = [mid - span * 0.56, mid + span * 0.56];
+    const cur = this.hi - this.lo;
+    const inside = lo >= this.lo && hi <= this.hi;
+    if (!inside || span < 0.4 * cur) {
+      this.lo = want[0];
+      this.hi = want[1];
+    }
+    return [this.lo, this.hi];
+  }
+}
+
+/**
+ * A live strip chart of some stream fields.
+ * series: [{key, label, color, scale, width, dash}]; value shown = raw × scale.
+ */
+export class StripChart extends CanvasPlot {
+  constructor(canvas, opts) {
+    super(canvas, opts);
+    this.series = opts.series;
+    this.range = new AutoRange(opts.minSpan ?? 1);
+    this.fixedRange = opts.fixedRange || null; // () => [lo, hi] | null
+    this.hlines = opts.hlines || (() => []);
+    this.digits = opts.digits ?? 3;
+    this.hoverT = null;
+    this.selection = null;
+    this.lastExtent = null;
+  }
+
+  draw(ring, t0, t1) {
+    this.resize();
+    const r = this.plotRect;
+    const i0 = Math.max(0, ring.lowerBound(t0) - 1);
+    const i1 = Math.min(ring.length, ring.lowerBound(t1) + 1);
+    // Y extent over the visible samples.
+    let lo = Infinity;
+    let hi = -Infinity;
+    for (const s of this.series) {
+      const col = ring.cols.get(s.key);
+      if (!col) continue;
+      const k = s.scale ?? 1;
+      for (let i = i0; i < i1; i++) {
+        const v = col[(ring.start + i) % ring.capacity] * k;
+        if (v < lo) lo = v;
+        if (v > hi) hi = v;
+      }
+    }
+    // A fixed range (the torque chart: ± its limit) clips what lies beyond it.
+    const fixed = this.fixedRange ? this.fixedRange() : null;
+    const [y0, y1] = fixed || this.range.fit(lo, hi);
+    this.lastExtent = { t0, t1, y0, y1 };
+    this.drawFrame(t0, t1, y0, y1, { xLabel: "t [s]", hlines: this.hlines() });
+    const ctx = this.ctx;
+    ctx.save();
+    ctx.beginPath();
+    ctx.rect(r.x, r.y, r.w, r.h);
+    ctx.clip();
+    const tcol = ring.cols.get("t");
+    for (const s of this.series) {
+      const col = ring.cols.get(s.key);
+      if (!col || !tcol || i1 - i0 < 1) continue;
+      this.drawSeries(ring, tcol, col, s, i0, i1, t0, t1, y0, y1);
+    }
+    if (this.selection) {
+      const [a, b] = this.selection;
+      ctx.fillStyle = "rgba(9, 105, 218, 0.15)";
+      const xa = this.xPix(Math.min(a, b), t0, t1);
+      const xb = this.xPix(Math.max(a, b), t0, t1);
+      ctx.fillRect(xa, r.y, xb - xa, r.h);
+    }
+    ctx.restore();
+    // Legend with the latest (or hovered) values.
+    let idx = ring.length - 1;
+    if (this.hoverT !== null && ring.length) {
+      idx = Math.min(ring.length - 1, ring.lowerBound(this.hoverT));
+      const x = this.xPix(this.hoverT, t0, t1);
+      ctx.strokeStyle = "#57606a";
+      ctx.setLineDash([3, 3]);
+      ctx.beginPath();
+      ctx.moveTo(x, r.y);
+      ctx.lineTo(x, r.y + r.h);
+      ctx.stroke();
+      ctx.setLineDash([]);
+    }
+    this.drawLegend(
+      this.series.map((s) => ({
+        label: s.label,
+        color: s.color,
+        dash: s.dash,
+        value:
+          idx >= 0 && ring.cols.has(s.key)
+            ? (ring.get(s.key, idx) * (s.scale ?? 1)).toFixed(this.digits)
+            : "–",
+      })),
+    );
+  }
+
+  drawSeries(ring, tcol, col, s, i0, i1, t0, t1, y0, y1) {
+    const ctx = this.ctx;
+    const r = this.plotRect;
+    const k = s.scale ?? 1;
+    const cap = ring.capacity;
+    const st = ring.start;
+    const xs = r.w / (t1 - t0);
+    const ys = r.h / (y1 - y0);
+    const yb = r.y + r.h;
+    ctx.strokeStyle = s.color;
+    ctx.lineWidth = s.width ?? 2;
+    ctx.setLineDash(s.dash || []);
+    ctx.lineJoin = "round";
+    ctx.beginPath();
+    const n = i1 - i0;
+    if (n <= r.w * 1.5) {
+      for (let i = i0; i < i1; i++) {
+        const j = (st + i) % cap;
+        const x = r.x + (tcol[j] - t0) * xs;
+        const y = yb - (col[j] * k - y0) * ys;
+        if (i === i0) ctx.moveTo(x, y);
+        else ctx.lineTo(x, y);
+      }
+    } else {
+      // Min/max per pixel column.
+      let colX = -1;
+      let mn = 0;
+      let mx = 0;
+      let started = false;
+      const flush = () => {
+        const x = r.x + colX + 0.5;
+        const a = yb - (mn - y0) * ys;
+        const b = yb - (mx - y0) * ys;
+        if (!started) {
+          ctx.moveTo(x, a);
+          started = true;
+        } else ctx.lineTo(x, a);
+        if (b !== a) ctx.lineTo(x, b);
+      };
+      for (let i = i0; i < i1; i++) {
+        const j = (st + i) % cap;
+        const cx = Math.floor((tcol[j] - t0) * xs);
+        const v = col[j] * k;
+        if (cx !== colX) {
+          if (colX >= 0 || started) flush();
+          colX = cx;
+          mn = v;
+          mx = v;
+        } else {
+          if (v < mn) mn = v;
+          if (v > mx) mx = v;
+        }
+      }
+      flush();
+    }
+    ctx.stroke();
+    ctx.setLineDash([]);
+  }
+
+  /** Time at a client x coordinate, or null outside the plot. */
+  timeAt(clientX) {
+    if (!this.lastExtent) return null;
+    const rect = this.canvas.getBoundingClientRect();
+    const r = this.plotRect;
+    const x = clientX - rect.left - r.x;
+    if (x < 0 || x > r.w) return null;
+    const { t0, t1 } = this.lastExtent;
+    return t0 + (x / r.w) * (t1 - t0);
+  }
+}
+
+/**
+ * A static x–y plot: series [{x, y, label, color, dash, width}] of equal-length arrays.
+ */
+export class LinePlot extends CanvasPlot {
+  constructor(canvas, opts = {}) {
+    super(canvas, { ...opts, margin: { bottom: 42, ...(opts.margin || {}) } });
+    this.series = [];
+    this.xLabel = opts.xLabel || "";
+    this.vlines = [];
+    this.hlines = [];
+    this.yMinSpan = opts.minSpan ?? 0;
+    this.message = opts.message || "";
+  }
+
+  setData(series, { vlines = [], hlines = [], xLabel } = {}) {
+    this.series = series;
+    this.vlines = vlines;
+    this.hlines = hlines;
+    if (xLabel !== undefined) this.xLabel = xLabel;
+    this.message = "";
+    this.draw();
+  }
+
+  draw() {
+    this.resize();
+    let x0 = Infinity;
+    let x1 = -Infinity;
+    let y0 = Infinity;
+    let y1 = -Infinity;
+    for (const s of this.series) {
+      for (let i = 0; i < s.x.length; i++) {
+        const x = s.x[i];
+        const y = s.y[i];
+        if (!Number.isFinite(x) || !Number.isFinite(y)) continue;
+        if (x < x0) x0 = x;
+        if (x > x1) x1 = x;
+        if (y < y0) y0 = y;
+        if (y > y1) y1 = y;
+      }
+    }
+    if (!(x1 > x0)) {
+      x0 = 0;
+      x1 = 1;
+    }
+    if (!(y1 >= y0)) {
+      y0 = -1;
+      y1 = 1;
+    }
+    const span = Math.max(y1 - y0, this.yMinSpan, 1e-12);
+    const mid = (y0 + y1) / 2;
+    y0 = mid - span * 0.55;
+    y1 = mid + span * 0.55;
+    this.drawFrame(x0, x1, y0, y1, { xLabel: this.xLabel, vlines: this.vlines, hlines: this.hlines });
+    const ctx = this.ctx;
+    const r = this.plotRect;
+    ctx.save();
+    ctx.beginPath();
+    ctx.rect(r.x, r.y, r.w, r.h);
+    ctx.clip();
+    for (const s of this.series) {
+      ctx.strokeStyle = s.color;
+      ctx.lineWidth = s.width ?? 2;
+      ctx.setLineDash(s.dash || []);
+      ctx.beginPath();
+      let started = false;
+      // Decimate to about two points per pixel with min/max, like the strip charts.
+      const n = s.x.length;
+      const stride = Math.max(1, Math.floor(n / (r.w * 2)));
+      for (let i = 0; i < n; i += stride) {
+        let mn = s.y[i];
+        let mx = s.y[i];
+        for (let j = i + 1; j < Math.min(n, i + stride); j++) {
+          if (s.y[j] < mn) mn = s.y[j];
+          if (s.y[j] > mx) mx = s.y[j];
+        }
+        const x = this.xPix(s.x[i], x0, x1);
+        if (!Number.isFinite(mn)) continue;
+        if (!started) {
+          ctx.moveTo(x, this.yPix(mn, y0, y1));
+          started = true;
+        } else ctx.lineTo(x, this.yPix(mn, y0, y1));
+        if (mx !== mn) ctx.lineTo(x, this.yPix(mx, y0, y1));
+      }
+      ctx.stroke();
+    }
+    ctx.restore();
+    ctx.setLineDash([]);
+    if (this.message) {
+      ctx.font = this.font;
+      ctx.fillStyle = "#57606a";
+      ctx.textAlign = "center";
+      ctx.fillText(this.message, r.x + r.w / 2, r.y + r.h / 2);
+    }
+    this.drawLegend(this.series.map((s) => ({ label: s.label, color: s.color, dash: s.dash })));
+  }
+}
