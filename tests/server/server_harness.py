@@ -84,7 +84,8 @@ def start_server(data_dir: Path, **settings: str) -> LiveServer:
     sock.close()
     url = f"http://127.0.0.1:{port}"
     server = LiveServer(url, port, data_dir, proc, env)
-    deadline = time.monotonic() + 30.0
+    # A bound, not a wait: a loaded 2-core machine has taken 8-30 s to import and start.
+    deadline = time.monotonic() + 120.0
     with httpx.Client(timeout=1.0) as client:
         while True:
             if proc.poll() is not None:
