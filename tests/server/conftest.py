@@ -12,7 +12,9 @@ from server_harness import LECTURER_TOKEN, LiveServer, start_server
 @pytest.fixture(scope="session")
 def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
     """One server shared by the server tests (viser on, ephemeral ports)."""
-    server = start_server(tmp_path_factory.mktemp("data"))
+    # Leases here must outlive a slow module on a loaded machine (expiry has its own test
+    # and server in test_lease_restart.py).
+    server = start_server(tmp_path_factory.mktemp("data"), lease_ttl_s="600")
     yield server
     code = server.stop()
     assert code == 0, (server.data_dir / "server.log").read_text(errors="replace")[-3000:]
