@@ -14,6 +14,8 @@ Run:  .venv/bin/python bench/bench_simulate.py [--write]   (--write updates benc
 from __future__ import annotations
 
 import argparse
+import gc
+import os
 import platform
 import sys
 import time
@@ -29,14 +31,21 @@ from controlcore.plant import BatchPlant  # noqa: E402
 from controlcore.simulate import simulate  # noqa: E402
 
 KP, KD, TARGET, DURATION, DT = 3.0, 1.2, 1.57, 10.0, 1e-3
+ROUNDS = 9
 
 
 def best_of(fn, repeat: int = 5) -> float:
+    """Best wall time [s] of ``repeat`` calls, the garbage collector paused as timeit does."""
     times = []
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
+        gc.collect()
+        gc.disable()
+        try:
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        finally:
+            gc.enable()
     return min(times)
 
 
@@ -92,12 +101,21 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--write", action="store_true", help="update bench/RESULTS.md")
     args = ap.parse_args()
+    # One CPU for every row: on this 2-vCPU VM an unpinned single-threaded run that migrates
+    # between CPUs took twice as long (18 vs 40 ms), at random, which no ratio survives.
+    cpu = max(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {cpu})
     model = FlexLinkModel(n_modes=3)
     models = [FlexLinkModel(FlexLinkParams(hub_inertia=2.5e-3 + 1e-6 * k), 3) for k in range(1000)]
     run_simulate(model)  # warm-up
-    t_sim = best_of(lambda: run_simulate(model))
-    t_batch = best_of(lambda: run_batch(models), repeat=3)
-    t_ivp = best_of(lambda: run_solve_ivp(model), repeat=3)
+    # Interleaved rounds, so that a slow spell of the shared host hits every row alike; each
+    # row keeps its best time over all rounds.
+    t_sim = t_batch = t_ivp = float("inf")
+    for k in range(ROUNDS):
+        t_sim = min(t_sim, best_of(lambda: run_simulate(model), repeat=4))
+        t_ivp = min(t_ivp, best_of(lambda: run_solve_ivp(model), repeat=1))
+        if k % 3 == 0:
+            t_batch = min(t_batch, best_of(lambda: run_batch(models), repeat=1))
     try:
         pc = run_python_control(model)
         t_pc = best_of(pc, repeat=1)
@@ -124,15 +142,31 @@ def main() -> None:
             f"| {name} | {t:.4f} | {rtf:,.0f}× | {sps:,.0f} | {sps / (steps / t_ivp):.1f}× |"
         )
     table = "\n".join(lines)
+    ivp_rate = steps / t_ivp
+    sim_rate, batch_rate = steps / t_sim, 1000 * steps / t_batch
+
+    def verdict(ok: bool) -> str:
+        return "met" if ok else "**not met**"
+
+    goals = (
+        f"Goals (issue 2): single run ≥ 300× real time — {verdict(DURATION / t_sim >= 300)} "
+        f"({DURATION / t_sim:,.0f}×); batch ≥ 1,000,000 plant-steps/s for 1,000 plants — "
+        f"{verdict(batch_rate >= 1e6)} ({batch_rate / 1e6:.1f} M); both ≥ 10× solve_ivp — single "
+        f"{verdict(sim_rate >= 10 * ivp_rate)} ({sim_rate / ivp_rate:.1f}×), batch "
+        f"{verdict(batch_rate >= 10 * ivp_rate)} ({batch_rate / ivp_rate:.0f}×). The timed runs "
+        "pause the garbage collector (as timeit does), for every row alike."
+    )
     header = (
-        f"10 s closed loop at 1 kHz, PD on the hub, 3-mode rig. Best of several runs, "
+        f"10 s closed loop at 1 kHz, PD on the hub, 3-mode rig. Best of {ROUNDS} interleaved "
+        f"rounds in one process pinned to CPU {cpu}, "
         f"{platform.python_version()}, numpy {np.__version__}, {platform.machine()}, "
         f"{time.strftime('%Y-%m-%d')}."
     )
     print(header)
     print(table)
+    print(goals)
     if args.write:
-        write_section("Simulation", header + "\n\n" + table)
+        write_section("Simulation", header + "\n\n" + table + "\n\n" + goals)
 
 
 def write_section(title: str, body: str) -> None:

@@ -14,7 +14,7 @@ import numpy as np
 import numpy.typing as npt
 
 from .model import FlexLinkModel
-from .modes import ClampedFreeModes
+from .modes import clamped_free_modes
 from .params import FlexLinkParams
 from .signals import UNUSABLE_STATUS, Measurement, Reading
 
@@ -38,7 +38,7 @@ class SingularPlacementError(ValueError):
 
 def optimal_gauge_positions(params: FlexLinkParams, n_modes: int = 3) -> FloatArray:
     """Zeros of φ''_{n+1}(r) on the beam: n gauges blind to the first rejected mode [m]."""
-    modes = ClampedFreeModes(params.beam_length, n_modes + 1)
+    modes = clamped_free_modes(params.beam_length, n_modes + 1)
     zeros = modes.curvature_zeros(n_modes + 1)
     if len(zeros) < n_modes:
         raise SingularPlacementError(f"mode {n_modes + 1} has only {len(zeros)} curvature zeros")
@@ -76,7 +76,7 @@ class GaugeDecoupler:
         self.positions = pos
         self.n_modes = n
         self.half_thickness = 0.5 * params.beam_thickness
-        modes = ClampedFreeModes(params.beam_length, n)
+        modes = clamped_free_modes(params.beam_length, n)
         self.G = modes.shape(pos, 2).T  # (n_gauges, n_modes), φᵢ''(rⱼ)
         s = np.linalg.svd(self.G, compute_uv=False)
         self.condition_number = float(s[0] / s[-1]) if s[-1] > 0 else math.inf
@@ -147,7 +147,7 @@ class Estimator:
         self.dt = dt
         self.decoupler = decoupler or GaugeDecoupler(p)
         n = self.decoupler.n_modes
-        modes = ClampedFreeModes(p.beam_length, n)
+        modes = clamped_free_modes(p.beam_length, n)
         self.n_modal = n
         self.tip_row = modes.shape([p.beam_length])[:, 0]
         self._arm = p.hub_radius + p.beam_length

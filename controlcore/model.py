@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 import scipy.linalg
 
-from .modes import MAX_MODES, ClampedFreeModes
+from .modes import MAX_MODES, clamped_free_modes
 from .params import FlexLinkParams
 
 __all__ = ["FlexLinkModel", "ModelVariant", "OUTPUT_NAMES"]
@@ -74,7 +74,7 @@ class FlexLinkModel:
         self.n_modes = n_modes
         self.variant: ModelVariant = variant
         p = self.params
-        self.modes = ClampedFreeModes(p.beam_length, n_modes)
+        self.modes = clamped_free_modes(p.beam_length, n_modes)
         self.clamped_free_omegas: FloatArray = self.modes.frequencies(
             p.flexural_rigidity, p.linear_density
         )

@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import brentq
 
-__all__ = ["ClampedFreeModes", "clamped_free_eigenvalues", "MAX_MODES"]
+__all__ = ["ClampedFreeModes", "clamped_free_modes", "clamped_free_eigenvalues", "MAX_MODES"]
 
 MAX_MODES = 20
 FloatArray = npt.NDArray[np.float64]
@@ -43,9 +43,14 @@ def clamped_free_eigenvalues(n: int) -> tuple[float, ...]:
     return tuple(roots)
 
 
+@lru_cache(maxsize=4)
+def _leggauss(order: int) -> tuple[FloatArray, FloatArray]:
+    return np.polynomial.legendre.leggauss(order)
+
+
 def _gauss_legendre_panels(length: float, panels: int = 64, order: int = 16):
     """Composite Gauss–Legendre nodes and weights on [0, length]."""
-    x, w = np.polynomial.legendre.leggauss(order)
+    x, w = _leggauss(order)
     edges = np.linspace(0.0, length, panels + 1)
     half = np.diff(edges) / 2.0
     mid = (edges[:-1] + edges[1:]) / 2.0
@@ -89,6 +94,21 @@ class ClampedFreeModes:
         object.__setattr__(self, "tip_slope", self.shape(np.array([self.length]), 1)[:, 0])
         object.__setattr__(self, "root_curvature", self.shape(np.array([0.0]), 2)[:, 0])
         object.__setattr__(self, "root_shear", self.shape(np.array([0.0]), 3)[:, 0])
+        for name in (
+            "beta_l",
+            "beta",
+            "alpha",
+            "mu",
+            "gamma",
+            "tip_slope",
+            "root_curvature",
+            "root_shear",
+            "_one_minus_sigma",
+            "_one_plus_sigma",
+            "_sigma",
+            "_scale",
+        ):
+            getattr(self, name).flags.writeable = False  # shared through clamped_free_modes
 
     # Annotations for the attributes set in __post_init__ (frozen dataclass).
     beta_l: FloatArray = field(init=False, repr=False)
@@ -145,3 +165,10 @@ class ClampedFreeModes:
             lo, hi = grid[k], grid[k + 1]
             zeros.append(brentq(lambda x: self.shape([x], 2)[mode - 1, 0], lo, hi, xtol=1e-14))
         return np.array([z for z in zeros if 0 < z < self.length])
+
+
+@lru_cache(maxsize=64)
+def clamped_free_modes(length: float, n: int) -> ClampedFreeModes:
+    """The (immutable) ClampedFreeModes of (length [m], n), built once: a build costs ~0.5 ms,
+    and the model, the decoupler and the estimator each need one per simulation."""
+    return ClampedFreeModes(length, n)

@@ -13,7 +13,7 @@ import scipy.linalg
 
 from .model import FlexLinkModel
 
-__all__ = ["Plant", "BatchPlant", "discretize"]
+__all__ = ["Plant", "BatchPlant", "discretize", "replay_states"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -28,6 +28,48 @@ def discretize(A: FloatArray, B: FloatArray, dt: float) -> tuple[FloatArray, Flo
     aug[:n, n:] = B
     E = scipy.linalg.expm(aug * dt)
     return E[:n, :n].copy(), E[:n, n:].copy()
+
+
+def replay_states(
+    Phi: FloatArray, Gamma: FloatArray, s0: FloatArray, torques: FloatArray, block: int = 32
+) -> FloatArray:
+    """States s[0..N-1] of s[k+1] = Φ s[k] + Γ τ[k] for a recorded torque sequence τ (N,).
+
+    The recursion a Plant steps, in three matrix products instead of N small ones: with blocks
+    of B steps, s[aB+i] = Φⁱ x_a + Σ_{j<i} Φ^{i-1-j} Γ τ[aB+j], where the block start states
+    x_a come from a short recursion x_{a+1} = Φᴮ x_a + Σ_j Φ^{B-1-j} Γ τ[aB+j]. Lets the offline
+    simulator log only the torque in its hot loop.
+    """
+    u = np.asarray(torques, dtype=float)
+    n, N = s0.size, u.size
+    if N == 0:
+        return np.empty((0, n))
+    B = max(1, min(block, N))
+    nb = -(-N // B)
+    ub = np.zeros(nb * B)
+    ub[:N] = u
+    ub = ub.reshape(nb, B)
+    gamma = Gamma[:, 0]
+    powers = np.empty((B + 1, n, n))  # Φ⁰ … Φᴮ
+    powers[0] = np.eye(n)
+    for i in range(1, B + 1):
+        powers[i] = Phi @ powers[i - 1]
+    impulse = powers[:B] @ gamma  # (B, n): Φⁱ Γ
+    # Block-to-block: forcing of every block at once, then nb small steps.
+    forcing = ub @ impulse[::-1]  # (nb, n): Σ_j Φ^{B-1-j} Γ τ[aB+j]
+    starts = np.empty((nb, n))
+    x = np.asarray(s0, dtype=float)
+    PhiB = powers[B]
+    for a in range(nb):
+        starts[a] = x
+        x = PhiB @ x + forcing[a]
+    # Within blocks: toeplitz[j, i, :] = Φ^{i-1-j} Γ for j < i, else 0.
+    toeplitz = np.zeros((B, B, n))
+    for i in range(1, B):
+        toeplitz[:i, i, :] = impulse[i - 1 :: -1]
+    out = starts @ powers[:B].reshape(B * n, n).T  # row a: (Φ⁰ x_a, Φ¹ x_a, …)
+    out += ub @ toeplitz.reshape(B, B * n)
+    return out.reshape(nb * B, n)[:N]
 
 
 def _initial_state(

@@ -20,6 +20,7 @@ Two paths compute the same thing:
 from __future__ import annotations
 
 import math
+from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -29,7 +30,7 @@ import numpy.typing as npt
 from .controllers.base import Controller
 from .estimation import Estimator
 from .model import FlexLinkModel
-from .plant import Plant
+from .plant import Plant, replay_states
 from .sensors import Encoder, StrainGauges
 from .signals import Measurement, Reading, RefSample
 
@@ -176,8 +177,10 @@ def _run_linear(
     """Fast path: one matrix product per step (ideal gauges, quantised encoder).
 
     Two buffers alternate as "this cycle" and "next cycle", each with a Measurement whose
-    arrays are views into it, so the hot loop creates no arrays. True outputs are computed
-    from the logged states after the loop.
+    arrays are views into it, so the hot loop creates no arrays. The loop logs only scalars
+    (torque, encoder angle, reference); the state trajectory is replayed from the torques
+    afterwards in a few matrix products (``plant.replay_states``), and every logged signal is a
+    linear function of it.
     """
     p = model.params
     est = Estimator(
@@ -195,8 +198,7 @@ def _run_linear(
     i_eps = i_qd + nm
     i_tip = i_eps + ng
     i_mom = i_tip + 1
-    i_theta, i_ref, i_refr = i_mom + 1, i_mom + 2, i_mom + 3  # logged only (rows of F are 0)
-    width = i_refr + 1
+    width = i_mom + 1
     F = np.zeros((width, width))
     F[:ns, :ns] = plant.Phi  # s' = Φ s + Γ u
     F[:ns, i_u] = plant.Gamma[:, 0]
@@ -209,22 +211,22 @@ def _run_linear(
     F[i_qd : i_qd + nm, i_qd : i_qd + nm] = aq * np.eye(nm)
     F[i_tip, : i_u + 1] = est.tip_row @ QF
     F[i_mom, : i_u + 1] = est.moment_row @ QF
-    bufs = (np.zeros(width), np.zeros(width))
-    meas = tuple(
+    cur, nxt = np.zeros(width), np.zeros(width)
+    m, m_next = (
         Measurement(
             strains=b[i_eps : i_eps + ng], modal=b[i_q : i_q + nm], modal_rate=b[i_qd : i_qd + nm]
         )
-        for b in bufs
+        for b in (cur, nxt)
     )
     # Initial buffer: outputs consistent with s0, rate filters primed (zero rate).
-    s0 = plant.state
-    cur = bufs[0]
+    s0 = plant.state.copy()
     cur[:ns] = s0
     cur[i_eps : i_eps + ng] = S @ s0
     cur[i_q : i_q + nm] = E @ cur[i_eps : i_eps + ng]
     cur[i_tip] = est.tip_row @ cur[i_q : i_q + nm]
     cur[i_mom] = est.moment_row @ cur[i_q : i_q + nm]
-    log = np.empty((steps, width))
+    zeros = bytes(8 * steps)
+    torque, angle, refv, refr = (array("d", zeros) for _ in range(4))
     res = Encoder(p.encoder_counts_per_rev).resolution
     arm = p.hub_radius + p.beam_length
     ah, bh = est.hub_rate_filter.a, est.hub_rate_filter.b
@@ -234,31 +236,34 @@ def _run_linear(
     evaluate, r = ref_of
     fn, takes_ref, _ = control
     for k in range(steps):
-        j = k & 1
-        cur, m = bufs[j], meas[j]
         t = k * dt
         theta = floor(cur.item(0) / res + 1e-9) * res
         rate = ah * rate + bh * (theta - theta_prev)
         theta_prev = theta
         # Plain floats for the controller: numpy scalars make its arithmetic ~5x slower.
-        tip, moment = cur[i_tip : i_mom + 1].tolist()
+        tip = cur.item(i_tip)
         m.t = t
         m.hub_angle = theta
         m.hub_rate = rate
         m.tip_deflection = tip
         m.tip_angle = theta + tip / arm
-        m.root_moment = moment
+        m.root_moment = cur.item(i_mom)
         if evaluate is not None:
             r = evaluate(t)
         u = fn(m, r) if takes_ref else fn(t, m)
         u = 0.0 if not isfinite(u) else (limit if u > limit else (-limit if u < -limit else u))
         cur[i_u] = u
-        cur[i_theta] = theta
-        cur[i_ref] = r.value
-        cur[i_refr] = r.rate
-        log[k] = cur
-        dot(F, cur, out=bufs[1 - j])
-    true = log[:, :ns] @ _true_outputs(model).T
+        torque[k] = u
+        angle[k] = theta
+        refv[k] = r.value
+        refr[k] = r.rate
+        dot(F, cur, out=nxt)
+        cur, nxt, m, m_next = nxt, cur, m_next, m
+    u_log = np.frombuffer(torque, dtype=float)
+    states = replay_states(plant.Phi, plant.Gamma, s0, u_log)
+    true = states @ _true_outputs(model).T
+    strains = states @ S.T
+    modal_estimate = strains @ E.T
     return SimResult(
         t=np.arange(steps) * dt,
         hub_angle=true[:, 0].copy(),
@@ -267,13 +272,13 @@ def _run_linear(
         tip_angle=true[:, 3].copy(),
         root_moment=true[:, 4].copy(),
         modal=true[:, 5:].copy(),
-        strains=log[:, i_eps : i_eps + ng].copy(),
-        measured_angle=log[:, i_theta].copy(),
-        modal_estimate=log[:, i_q : i_q + nm].copy(),
-        tip_deflection_estimate=log[:, i_tip].copy(),
-        torque=log[:, i_u].copy(),
-        reference=log[:, i_ref].copy(),
-        reference_rate=log[:, i_refr].copy(),
+        strains=strains,
+        measured_angle=np.frombuffer(angle, dtype=float),
+        modal_estimate=modal_estimate,
+        tip_deflection_estimate=modal_estimate @ est.tip_row,
+        torque=u_log,
+        reference=np.frombuffer(refv, dtype=float),
+        reference_rate=np.frombuffer(refr, dtype=float),
         meta={"dt": dt, "path": "linear", "n_modes": model.n_modes},
     )
 

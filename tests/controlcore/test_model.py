@@ -9,7 +9,7 @@ import pytest
 
 from controlcore.model import FlexLinkModel
 from controlcore.params import FlexLinkParams
-from controlcore.plant import BatchPlant, Plant
+from controlcore.plant import BatchPlant, Plant, replay_states
 
 
 def test_table_one_derived_quantities(paper_params: FlexLinkParams) -> None:
@@ -174,3 +174,18 @@ def test_plant_is_deterministic_and_resets(model3: FlexLinkModel) -> None:
     assert plant.t == pytest.approx(0.05)
     with pytest.raises(ValueError, match="modal"):
         plant.reset(0.0, [0.1, 0.2])
+
+
+@pytest.mark.parametrize("steps", [1, 31, 32, 1001])
+def test_replayed_states_equal_stepping_the_plant(model3: FlexLinkModel, steps: int) -> None:
+    plant = Plant(model3, 1e-3)
+    plant.reset(0.3, np.array([2e-3, -1e-4, 0.0]))
+    s0 = plant.state.copy()
+    torques = 2.0 * np.sin(0.37 * np.arange(steps)) + np.where(np.arange(steps) % 7 == 0, 3.0, 0.0)
+    stepped = []
+    for u in torques:
+        stepped.append(plant.state.copy())
+        plant.step(u)
+    replayed = replay_states(plant.Phi, plant.Gamma, s0, torques, block=32)
+    assert replayed.shape == (steps, model3.n_states)
+    np.testing.assert_allclose(replayed, np.array(stepped), rtol=0, atol=1e-10)
