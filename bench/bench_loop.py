@@ -34,6 +34,17 @@ def _busy(stop: threading.Event) -> None:
         x = (x * 31 + 7) % 1_000_003
 
 
+def _steal_ms() -> float:
+    """Time the hypervisor ran something else on this VM's CPUs, all CPUs summed [ms]
+    (/proc/stat's steal column, in 10 ms ticks): stalls no guest scheduling can prevent."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return 10.0 * int(fields[8])
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
 def _measure(kind: str, spin_s: float, busy: bool, seconds: float) -> dict:
     all_cpus = os.sched_getaffinity(0)
     stop = threading.Event()
@@ -54,7 +65,9 @@ def _measure(kind: str, spin_s: float, busy: bool, seconds: float) -> dict:
             t.start()
         loop.run()
         before = loop.status()["timing"]
+        steal0 = _steal_ms()
         time.sleep(seconds)  # the benchmark's measuring window, not a synchronisation
+        steal = _steal_ms() - steal0
         after = loop.status()
     finally:
         stop.set()
@@ -70,6 +83,7 @@ def _measure(kind: str, spin_s: float, busy: bool, seconds: float) -> dict:
         "overruns": t["overruns"] - before["overruns"],
         "cycles": t["cycles"] - before["cycles"],
         "mode": after["mode"],
+        "steal_ms": steal,
     }
 
 
@@ -92,8 +106,8 @@ def main() -> None:
     args = ap.parse_args()
     lines = [
         "| configuration | period error p50 [ms] | p99 [ms] | max [ms] | exec p50 [ms] "
-        "| exec p99 [ms] | overruns | p99 vs baseline |",
-        "|---|---|---|---|---|---|---|---|",
+        "| exec p99 [ms] | overruns | p99 vs baseline | host steal [ms] |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     base = None
     for label, kind, spin, busy in CONFIGS:
@@ -102,7 +116,7 @@ def main() -> None:
         lines.append(
             f"| {label} | {r['p50'] * 1e3:.3f} | {r['p99'] * 1e3:.3f} | {r['max'] * 1e3:.2f} | "
             f"{r['exec_p50'] * 1e3:.3f} | {r['exec_p99'] * 1e3:.3f} | {r['overruns']} | "
-            f"{r['p99'] / base:.2f} |"
+            f"{r['p99'] / base:.2f} | {r['steal_ms']:.0f} |"
         )
         print(lines[-1], flush=True)
     header = (

@@ -63,48 +63,72 @@ def _validation_error(exc: Exception, prefix: str) -> LoopCommandError:
     return LoopCommandError("invalid", f"{prefix}: {exc}", prefix)
 
 
-class _Stats:
-    """Rolling timing statistics of the last cycles (written by the loop, read by others)."""
+class LoopStats:
+    """Rolling timing statistics of the last cycles, one row per cycle in a ``SampleRing``.
 
-    def __init__(self) -> None:
-        self.period_error = np.zeros(_STATS_WINDOW)
-        self.exec_time = np.zeros(_STATS_WINDOW)
-        self.cycles = 0
+    Row: (period error [s], execution time [s], cycles so far, overruns so far, status
+    version: commands applied + supervisor transitions, so a reader knows whether the rest of
+    the status can have changed without asking the loop). The loop
+    writes; any thread — or, with ``shared=True``, any process — summarises, so that a
+    ``LoopProcess`` parent computes the percentiles itself instead of making the loop's
+    process hold its GIL for them (a 60,000-cycle percentile takes milliseconds).
+    """
+
+    WIDTH = 5
+
+    def __init__(self, shared: bool = False, ring: SampleRing | None = None) -> None:
+        self.ring = ring or SampleRing(_STATS_WINDOW + 8, self.WIDTH, shared=shared)
+        self._row = np.zeros(self.WIDTH)
         self.overruns = 0
 
-    def record(self, period_error: float, exec_time: float, overran: bool) -> None:
-        k = self.cycles % _STATS_WINDOW
-        self.period_error[k] = period_error
-        self.exec_time[k] = exec_time
-        self.cycles += 1
+    @classmethod
+    def attach(cls, shm_name: str) -> LoopStats:
+        return cls(ring=SampleRing.attach(shm_name, _STATS_WINDOW + 8, cls.WIDTH))
+
+    def record(
+        self, period_error: float, exec_time: float, overran: bool, version: int = 0
+    ) -> None:
         if overran:
             self.overruns += 1
+        row = self._row
+        row[0] = period_error
+        row[1] = exec_time
+        row[2] = self.ring.seq + 1
+        row[3] = self.overruns
+        row[4] = version
+        self.ring.append(row)
+
+    def version(self) -> int:
+        """Status version of the newest cycle (-1 before the first)."""
+        row = self.ring.latest()
+        return -1 if row is None else int(row[4])
 
     def summary(self, rate_hz: float) -> dict[str, float]:
-        n = min(self.cycles, _STATS_WINDOW)
+        rows, cycles = self.ring.read_since(self.ring.seq - _STATS_WINDOW)
         out: dict[str, float] = {
             "rate_hz": rate_hz,
-            "cycles": self.cycles,
-            "overruns": self.overruns,
+            "cycles": int(rows[-1, 2]) if len(rows) else cycles,
+            "overruns": int(rows[-1, 3]) if len(rows) else 0,
         }
-        if n == 0:
+        if len(rows) == 0:
             for key in ("period_error", "exec_time"):
                 for q in ("p50", "p99", "max"):
                     out[f"{key}_{q}_s"] = 0.0
             return out
-        pe = np.abs(self.period_error[:n])
-        ex = self.exec_time[:n]
-        out["period_error_p50_s"] = float(np.percentile(pe, 50))
-        out["period_error_p99_s"] = float(np.percentile(pe, 99))
+        pe = np.abs(rows[:, 0])
+        ex = rows[:, 1]
+        p50, p99 = np.percentile(pe, (50, 99))
+        out["period_error_p50_s"] = float(p50)
+        out["period_error_p99_s"] = float(p99)
         out["period_error_max_s"] = float(pe.max())
-        out["exec_time_p50_s"] = float(np.percentile(ex, 50))
-        out["exec_time_p99_s"] = float(np.percentile(ex, 99))
+        p50, p99 = np.percentile(ex, (50, 99))
+        out["exec_time_p50_s"] = float(p50)
+        out["exec_time_p99_s"] = float(p99)
         out["exec_time_max_s"] = float(ex.max())
         return out
 
-    def reset(self) -> None:
-        self.cycles = 0
-        self.overruns = 0
+    def close(self) -> None:
+        self.ring.close()
 
 
 class ControlLoop:
@@ -167,11 +191,12 @@ class ControlLoop:
         )
         self.limits = limits or SafetyLimits(torque_limit_nm=caps.torque_limit_nm)
         self.supervisor = Supervisor(self.limits)
-        self._stats = _Stats()
+        self._stats = LoopStats(shared=shared_ring)
         self._row = np.zeros(self.layout.width)
         self._idx = self.layout.index
         # Command queue: closures applied at the next cycle boundary in the loop thread.
         self._commands: collections.deque[tuple[Callable[[], Any], dict]] = collections.deque()
+        self._commands_applied = 0
         self._thread: threading.Thread | None = None
         self._stop_flag = threading.Event()
         self._closed = False
@@ -251,6 +276,7 @@ class ControlLoop:
                 box["result"] = apply()
             except Exception as exc:  # noqa: BLE001 - handed back to the caller
                 box["error"] = exc
+            self._commands_applied += 1
             box["done"].set()
 
     def set_controller(self, name: str, gains: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -404,14 +430,20 @@ class ControlLoop:
     def run_info(self) -> dict[str, Any]:
         return {k: v for k, v in self._run.items() if k != "t0"}
 
-    def status(self) -> dict[str, Any]:
+    @property
+    def stats_shm_name(self) -> str | None:
+        """Shared-memory name of the timing statistics (``shared_ring=True``), else None."""
+        return self._stats.ring.shm_name
+
+    def status(self, timing: bool = True) -> dict[str, Any]:
+        """Mode, controller, reference, run, backend, limits and (``timing``) loop timing."""
         sup = self.supervisor
         return {
             "mode": sup.mode.name,
             "reason": sup.reason,
             "controller": dict(self._controller_spec),
             "reference": dict(self._reference_spec),
-            "timing": self._stats.summary(self.rate_hz),
+            "timing": self._stats.summary(self.rate_hz) if timing else {},
             "transitions": [tr.to_dict() for tr in list(sup.transitions)],
             "run": self.run_info(),
             "backend": {**self.backend.capabilities.to_dict(), "state": self.backend.state.value},
@@ -524,7 +556,10 @@ class ControlLoop:
         self.ring._rows[(self.ring.seq - 1) % self.ring.capacity, self._idx["exec_time"]] = (
             exec_time
         )
-        self._stats.record(period_error, exec_time, overran)
+        sup = self.supervisor
+        self._stats.record(
+            period_error, exec_time, overran, self._commands_applied + sup.transition_count
+        )
         self.supervisor.record_cycle(self._t, overran)
 
     # --- virtual time --------------------------------------------------------------------
@@ -586,6 +621,11 @@ class ControlLoop:
                 self.backend.deactivate()
             except Exception:  # noqa: BLE001
                 pass
+
+    def release_shared_memory(self) -> None:
+        """Close (and, as their owner, unlink) the sample ring and the timing statistics."""
+        self.ring.close()
+        self._stats.close()
 
     def shutdown(self) -> None:
         """Stop the thread, write the safe command, deactivate and close the backend."""

@@ -16,15 +16,17 @@ child; on a physical rig the device's own watchdog has zeroed the torque within 
 
 from __future__ import annotations
 
+import gc
 import multiprocessing as mp
 import os
+import sys
 import threading
 import time
 import traceback
 from collections.abc import Callable
 from typing import Any
 
-from .loop import ControlLoop, LoopCommandError
+from .loop import ControlLoop, LoopCommandError, LoopStats
 from .model import FlexLinkModel
 from .params import FlexLinkParams
 from .ring import SampleRing
@@ -34,6 +36,7 @@ from .signals import SampleLayout
 __all__ = ["LoopProcess"]
 
 _CTX = mp.get_context("spawn")  # fork is unsafe beside uvicorn's and viser's threads
+_SWITCH_INTERVAL_S = 2e-4
 
 
 def _child_main(
@@ -51,6 +54,11 @@ def _child_main(
             os.setpriority(os.PRIO_PROCESS, 0, -10)
         except OSError:
             pass
+    # The command thread and the loop thread share this process's GIL and this one CPU (on
+    # another CPU the command thread, holding the GIL, gets preempted by the server's threads
+    # and stalls the loop for milliseconds). A command that computes (building a controller,
+    # say) holds the GIL for at most this long before the loop takes it back.
+    sys.setswitchinterval(_SWITCH_INTERVAL_S)
     try:
         backend = backend_factory()
         loop = ControlLoop(backend, shared_ring=True, estop_flag=estop_flag, **loop_kwargs)
@@ -68,9 +76,16 @@ def _child_main(
                 "n_modal": loop.layout.n_modal,
                 "params": params.to_dict() if params is not None else None,
                 "n_modes": loop.model.n_modes,
+                "stats_shm_name": loop.stats_shm_name,
+                "rate_hz": loop.rate_hz,
             },
         )
     )
+    # Everything built so far lives as long as the process: move it out of the collector's
+    # sight, so that a collection triggered by a command's garbage scans only young objects
+    # (a full collection over numpy/scipy/pydantic's objects holds the GIL for ~10 ms).
+    gc.collect()
+    gc.freeze()
     loop.start()
     try:
         while True:
@@ -97,7 +112,7 @@ def _child_main(
                 conn.send((req, "error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
     finally:
         loop.shutdown()
-        loop.ring.close()
+        loop.release_shared_memory()
 
 
 class LoopProcess:
@@ -134,6 +149,9 @@ class LoopProcess:
         self._proc: Any = None
         self._conn: Any = None
         self.ring: SampleRing | None = None
+        self._stats: LoopStats | None = None
+        self._status_cache: tuple[int, dict[str, Any]] | None = None
+        self._rate_hz = float(loop_kwargs.get("rate_hz", 1000.0))
         self._dead_reason = ""
         self._request = 0
         # E-stop bypasses the pipe: the child's loop checks this flag at every cycle start.
@@ -169,6 +187,11 @@ class LoopProcess:
         self.ring = SampleRing.attach(info["shm_name"], info["capacity"], self._width(info))
         if old is not None:
             old.close()
+        self._status_cache = None
+        old_stats, self._stats = self._stats, LoopStats.attach(info["stats_shm_name"])
+        if old_stats is not None:
+            old_stats.close()
+        self._rate_hz = float(info["rate_hz"])
         self.layout = SampleLayout(info["n_gauges"], info["n_modal"])
         params = FlexLinkParams.from_dict(info["params"]) if info["params"] else None
         self.model = FlexLinkModel(params, info["n_modes"]) if params else FlexLinkModel()
@@ -274,7 +297,20 @@ class LoopProcess:
                 "backend": {},
                 "limits": {},
             }
-        return self._call("status")
+        # Asking the child costs its loop thread the GIL for a while; ask only when the status
+        # version (commands applied + transitions, published every cycle) says it changed.
+        version = self._stats.version() if self._stats is not None else -1
+        cached = self._status_cache
+        if cached is None or version < 0 or cached[0] != version:
+            cached = (version, self._call("status", timing=False))
+            self._status_cache = cached
+        status = dict(cached[1])
+        # Percentiles computed here, from the shared statistics, not in the loop's process.
+        status["timing"] = self._stats.summary(self._rate_hz) if self._stats else {}
+        latest = self.ring.latest() if self.ring is not None else None
+        if latest is not None:
+            status["t"] = float(latest[self.layout.index["t"]])
+        return status
 
     def kill(self, reason: str) -> None:
         if self._proc is not None and self._proc.is_alive():
@@ -298,6 +334,9 @@ class LoopProcess:
         self._proc = None
         if self.ring is not None:
             self.ring.close()
+        if self._stats is not None:
+            self._stats.close()
+            self._stats = None
 
     def __enter__(self) -> LoopProcess:
         return self

@@ -81,6 +81,7 @@ class Supervisor:
         self.mode = Mode.IDLE
         self.reason = "ready"
         self.transitions: collections.deque[Transition] = collections.deque(maxlen=history)
+        self.transition_count = 0  # every transition ever (the deque keeps the last ones)
         self._consecutive_overruns = 0
         self._overrun_times: collections.deque[float] = collections.deque()
         self.overruns = 0
@@ -90,6 +91,7 @@ class Supervisor:
         if target is self.mode and reason == self.reason:
             return
         self.transitions.append(Transition(t, self.mode, target, reason))
+        self.transition_count += 1
         self.mode = target
         self.reason = reason
 
