@@ -44,6 +44,11 @@ window.flexlab = {
     const i = ring.lowerBound(t);
     return i < ring.length && ring.cols.has(field) ? ring.get(field, i) : NaN;
   },
+  /** Median time [ms] the four charts took to draw, over the last 240 frames. */
+  drawMsMedian() {
+    const sorted = [...drawTimes].sort((a, b) => a - b);
+    return sorted.length ? sorted[Math.floor(sorted.length / 2)] : NaN;
+  },
   /** Largest |value| of `field` over the samples in the ring. */
   maxAbs(field) {
     let m = 0;
@@ -613,6 +618,7 @@ function attachChartInteraction(chart) {
 const MAX_FPS = Math.max(1, Number(new URLSearchParams(location.search).get("fps")) || 1000);
 let fpsWindow = [];
 let lastDraw = -Infinity;
+const drawTimes = []; // [ms] the charts' own drawing time, last 240 frames
 function drawLoop(now) {
   requestAnimationFrame(drawLoop);
   if (now - lastDraw < 1000 / MAX_FPS - 2) return;
@@ -621,6 +627,8 @@ function drawLoop(now) {
   const start = performance.now();
   for (const c of charts) c.draw(src, t0, t1);
   stats.lastDrawMs = performance.now() - start;
+  drawTimes.push(stats.lastDrawMs);
+  if (drawTimes.length > 240) drawTimes.shift();
   stats.chartFrames += 1;
   fpsWindow.push(now);
   while (fpsWindow.length && fpsWindow[0] < now - 1000) fpsWindow.shift();
@@ -701,11 +709,12 @@ function runMetricsSummary(run) {
     if (typeof v === "number" && Number.isFinite(v)) parts.push(`${label} ${(v * scale).toPrecision(3)}${unit}`);
   };
   pick("rise", step.rise_time_s ?? step.rise_time, " s");
-  pick("overshoot", step.overshoot_pct ?? (step.overshoot !== undefined ? step.overshoot * 100 : undefined), " %");
+  pick("overshoot", step.overshoot_pct ?? step.overshoot, " %"); // analysis.step_metrics: [%]
   pick("settle", step.settling_time_s ?? step.settling_time, " s");
   pick("peak tip", m.peak_tip_deflection_m, " mm", 1e3);
   pick("peak τ", m.peak_torque_nm, " N·m");
   pick("rms err", m.rms_tracking_error_rad, " rad");
+  if (run.mode_after === "FAULT" || run.mode_after === "ESTOP") parts.push(`${run.mode_after}: ${run.end_reason ?? ""}`);
   return parts.join(" · ") || (run.status ? String(run.status) : "–");
 }
 

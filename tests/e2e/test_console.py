@@ -1,0 +1,432 @@
+"""The console in a real browser against a real server: an operator and a viewer side by side.
+
+One server and two browser contexts (each its own session storage, so its own lease) are
+shared by the tests of this module, which run in order like a lab session: the page loads, the
+operator claims the rig, tunes strain feedback and runs a step while a viewer watches, the
+run is listed and downloaded, then E-STOP from the keyboard and from the viewer's button.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from browser_harness import E2E_CHART_FPS, Server, save_readme_shot
+
+pytest.importorskip("playwright.sync_api")
+from playwright.sync_api import Browser, Page, expect  # noqa: E402
+
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(240)]
+
+# Generous: with software WebGL on a loaded 2-core machine a page may answer slowly. Waits end
+# as soon as their condition holds, so a fast machine does not pay for these.
+expect.set_options(timeout=20_000)
+
+VIEWPORT = {"width": 1920, "height": 1080}
+REFERENCE_KINDS = {
+    "step", "ramp", "trapezoid", "sine", "square", "chirp", "minimum_jerk", "sampled",
+}  # fmt: skip
+
+
+class Console:
+    """One console tab: its page and every console error or page error it reported."""
+
+    def __init__(self, browser: Browser, url: str, *, view_3d: bool = True) -> None:
+        self.context = browser.new_context(viewport=VIEWPORT, accept_downloads=True)
+        if not view_3d:
+            # The console remembers the viewer's choice of no 3D view.
+            self.context.add_init_script("localStorage.setItem('flexlab.view3d', 'off')")
+        self.context.set_default_timeout(30_000)
+        self.page: Page = self.context.new_page()
+        self.errors: list[str] = []
+        self.before_3d = b""  # the 3D view's pixels with the beam at rest
+        self.page.on("console", lambda m: self.errors.append(m.text) if m.type == "error" else None)
+        self.page.on("pageerror", lambda e: self.errors.append(f"page error: {e}"))
+        self.page.goto(f"{url}/?fps={E2E_CHART_FPS}")
+        self.wait("document.body.dataset.ready === '1'", timeout=60_000)
+
+    def js(self, expression: str) -> Any:
+        return self.page.evaluate(expression)
+
+    def wait(self, expression: str, timeout: float = 20_000) -> None:
+        """Wait until a JS expression is truthy (polled every 100 ms, not per animation frame:
+        with software WebGL the page may draw only a few frames per second)."""
+        self.page.wait_for_function(expression, polling=100, timeout=timeout)
+
+    def mode(self) -> str:
+        return str(self.js("document.body.dataset.mode"))
+
+    def close(self) -> None:
+        self.context.close()
+
+
+_T0 = time.monotonic()
+
+
+def phase(name: str) -> None:
+    """A timeline on stdout (shown for a failed test): where a slow machine spends its time."""
+    print(f"[{time.monotonic() - _T0:7.1f} s] {name}", flush=True)
+
+
+def server_mode(api: httpx.Client) -> str:
+    return str(api.get("/api/state").json()["mode"])
+
+
+def wait_server(api: httpx.Client, predicate: Any, timeout: float, what: str) -> float:
+    """Poll the REST API until ``predicate(api)``; returns the seconds it took."""
+    start = time.monotonic()
+    while not predicate(api):
+        if time.monotonic() - start > timeout:
+            st = api.get("/api/state").json()
+            raise AssertionError(
+                f"{what}: not within {timeout} s; server {st['mode']} ({st['reason']}), "
+                f"transitions {st['transitions'][-3:]}"
+            )
+        time.sleep(0.02)  # polling interval
+    return time.monotonic() - start
+
+
+def loop_time_past(t: float) -> Any:
+    """A predicate: the loop's latest sample is later than ``t`` [s]."""
+    return lambda api: api.get("/api/state").json()["sample"]["t"] > t
+
+
+def view_pixels(page: Page) -> bytes:
+    """A screenshot of the 3D view's box (a page clip: no wait for the element to be
+    "stable", which a page drawing a few frames per second may never seem)."""
+    box = page.locator("#viser").bounding_box()
+    assert box is not None
+    return page.screenshot(clip=box)
+
+
+def changed_pixels(before: bytes, after: bytes) -> int:
+    from PIL import Image
+
+    a = np.asarray(Image.open(io.BytesIO(before)).convert("RGB"), dtype=int)
+    b = np.asarray(Image.open(io.BytesIO(after)).convert("RGB"), dtype=int)
+    assert a.shape == b.shape
+    return int((np.abs(a - b).max(axis=2) > 40).sum())
+
+
+@pytest.fixture(scope="module")
+def operator(browser: Browser, server: Server) -> Iterator[Console]:
+    c = Console(browser, server.url)
+    yield c
+    c.close()
+
+
+@pytest.fixture(scope="module")
+def viewer(browser: Browser, server: Server, operator: Console) -> Iterator[Console]:
+    """A second tab in its own context, with its 3D view switched off (as a viewer on a slow
+    laptop would: one software-WebGL view is all this machine can afford next to the loop)."""
+    c = Console(browser, server.url, view_3d=False)
+    yield c
+    c.close()
+
+
+def test_console_loads_live_with_its_3d_view_and_no_error(
+    operator: Console, api: httpx.Client, screenshots: Path
+) -> None:
+    page = operator.page
+    # The live charts advance: samples arrive and frames are drawn.
+    samples = operator.js("flexlab.stats.stream.samples")
+    frames = operator.js("flexlab.stats.chartFrames")
+    operator.wait(f"flexlab.stats.stream.samples > {samples} + 500")
+    operator.wait(f"flexlab.stats.chartFrames > {frames} + 3")
+    # The 3D view is viser's own client, relayed through the console's port.
+    expect(page.frame_locator("#viser").locator("canvas").first).to_be_visible(timeout=60_000)
+    wait_server(api, lambda a: a.get("/api/viz").json()["clients"] >= 1, 60, "viser client")
+    # Controller picker and reference kinds come from the server's schemas.
+    names = [c["name"] for c in api.get("/api/controllers").json()]
+    options = page.locator("#controller-select option")
+    expect(options).to_have_count(len(names))
+    assert "strain_feedback" in options.evaluate_all("os => os.map(o => o.value)")
+    kinds = set(page.locator("#reference-kind option").evaluate_all("os => os.map(o => o.value)"))
+    assert kinds == REFERENCE_KINDS
+    # The gain fields carry units, bounds and help from the gain schema.
+    expect(page.locator("#gain-form .field")).not_to_have_count(0)
+    expect(page.locator("#gain-form .units").first).to_contain_text("[")
+    # Model panel: frequencies, gauges, condition number, mode shapes.
+    expect(page.locator("#freq-body tr")).not_to_have_count(0)
+    first_mode = page.locator("#freq-body tr").first.locator("td").nth(1).text_content()
+    assert float(first_mode) > 0
+    assert float(page.locator("#cond").text_content()) >= 1.0
+    expect(page.locator("#gauge-positions")).to_contain_text("94.4 mm")
+    page.screenshot(path=str(screenshots / "01-console-idle.png"))
+    # The beam at rest, for comparing after the step; then the view goes off until the run is
+    # over (on this machine software WebGL beside the 1 kHz loop pushes it into an overrun
+    # FAULT; *Hide 3D* is what a viewer on a weak laptop would press too).
+    operator.before_3d = view_pixels(page)
+    page.click("#view-toggle")
+    expect(page.locator("#viser")).to_be_hidden()
+    assert operator.errors == []
+
+
+def test_a_viewer_watches_read_only(viewer: Console) -> None:
+    page = viewer.page
+    viewer.wait("flexlab.stats.stream.samples > 500")
+    expect(page.locator("#lease-status")).to_contain_text("Nobody")
+    expect(page.locator("#run")).to_be_disabled()
+    expect(page.locator("#gain-form input").first).to_be_disabled()
+    expect(page.locator("#reference-form input").first).to_be_disabled()
+    expect(page.locator("#estop")).to_be_enabled()
+    # Its 3D view is off (never loaded); the charts take the room.
+    expect(page.locator("#viser")).to_be_hidden()
+    expect(page.locator("#live")).to_have_class("live no-3d")
+    assert page.locator("#viser").get_attribute("src") == "about:blank"
+    expect(page.locator("#view-toggle")).to_have_text("Show 3D")
+    assert viewer.errors == []
+
+
+def test_operator_runs_a_strain_feedback_step_a_viewer_sees_it(
+    operator: Console, viewer: Console, api: httpx.Client, screenshots: Path
+) -> None:
+    page = operator.page
+    phase("operator claims the lease")
+    page.fill("#lease-name", "Operator")
+    page.click("#lease-claim")
+    operator.wait("document.body.dataset.lease === 'mine'")
+    expect(viewer.page.locator("#lease-status")).to_contain_text("Operator", timeout=10_000)
+
+    phase("strain feedback, kv")
+    # Choose strain feedback and set a gain from the generated form.
+    page.select_option("#controller-select", "strain_feedback")
+    expect(page.locator("#gain-status")).to_contain_text("selected")
+    kv = page.locator("#gain-form input[name='kv']")
+    kv.fill("1.3")
+    kv.press("Enter")
+    expect(page.locator("#gain-status")).to_contain_text("kv = 1.3 applied")
+    ctrl = api.get("/api/controller").json()
+    assert ctrl["name"] == "strain_feedback" and ctrl["gains"]["kv"] == 1.3
+    # A value outside the schema's bounds is refused in the page, before any request.
+    kv.fill("-1")
+    kv.press("Enter")
+    expect(page.locator("#gain-form [data-field='kv'] .field-error")).to_contain_text("≥ 0")
+    kv.fill("1.3")
+
+    # The viewer, without the lease, cannot change gains: disabled here, refused by the server.
+    expect(viewer.page.locator("#gain-form input[name='kp']")).to_be_disabled(timeout=10_000)
+    # (Chromium logs the refused request as a console error: expected here, so not kept.)
+    with viewer.page.expect_console_message(lambda m: "401" in m.text) as refused:
+        status = viewer.js(
+            "fetch('/api/controller/gains', {method: 'PATCH', headers: {'Content-Type': "
+            "'application/json'}, body: JSON.stringify({gains: {kp: 9}})}).then(r => r.status)"
+        )
+    assert status == 401
+    viewer.errors.remove(refused.value.text)
+    assert api.get("/api/controller").json()["gains"]["kp"] != 9
+
+    # A step of 0.3 rad (a gentle one: on a starved test machine a long loop stall under a
+    # large torque bends the simulated beam past its fault limit), run until Stop.
+    page.select_option("#reference-kind", "step")
+    page.fill("#reference-form input[name='amplitude']", "0.3")
+    page.fill("#run-duration", "")
+    before_3d = operator.before_3d
+    assert before_3d, "the first test of this module captures the 3D view at rest"
+    t_before = operator.js("flexlab.ring.last('t')")
+    kp = page.locator("#gain-form input[name='kp']")
+    # Live tuning while running. If this machine starves the loop into a FAULT before the
+    # change is applied, the change did not happen during a run: run again and retry.
+    for kp_live in (3.2, 3.3, 3.4):
+        kp.fill(str(kp_live))  # committed with Enter once running
+        phase("run")
+        run_id = start_run(operator, api)
+        phase("running: live kp")
+        kp.press("Enter")
+        expect(page.locator("#gain-status")).to_contain_text(f"kp = {kp_live} applied")
+        assert api.get("/api/controller").json()["gains"]["kp"] == kp_live
+        if server_mode(api) == "RUNNING":
+            break
+    else:
+        raise AssertionError("every run faulted before its live gain change was applied")
+    # The beam moves in the viser scene (BeamScene's state, what every client is sent).
+    wait_server(api, lambda a: a.get("/api/viz").json()["hub_angle"] > 0.15, 20, "beam turned")
+
+    phase("charts in both tabs")
+    # The charts advanced through the run in both tabs, and they show the same samples.
+    operator.wait("flexlab.stats.seenModes.RUNNING === true")
+    viewer.wait("flexlab.stats.seenModes.RUNNING === true")
+    operator.wait("flexlab.maxAbs('hub_angle') > 0.15")
+    t_op = operator.js("flexlab.ring.last('t')")
+    assert t_op > t_before
+    viewer.wait(f"flexlab.ring.last('t') >= {t_op}")
+    hub_op = operator.js(f"flexlab.valueAt('hub_angle', {t_op})")
+    hub_view = viewer.js(f"flexlab.valueAt('hub_angle', {t_op})")
+    assert hub_op == hub_view and hub_op != 0.0
+    viewer.wait("flexlab.maxAbs('hub_angle') > 0.15")
+
+    phase("stop")
+    # Stop ends the run; it appears in the list of both tabs.
+    page.click("#stop")
+    wait_server(api, lambda a: server_mode(a) != "RUNNING", 10, "stopped")
+    # Pause freezes the charts with the step in them (while live they move on).
+    page.click("#pause")
+    expect(page.locator("#pause")).to_have_attribute("aria-pressed", "true")
+    frozen = operator.js("flexlab.state.view.t1")
+
+    phase("3D view back on")
+    # Back on, the 3D view shows the beam where the step left it: other pixels than before.
+    page.click("#view-toggle")
+    expect(page.frame_locator("#viser").locator("canvas").first).to_be_visible(timeout=60_000)
+    deadline = time.monotonic() + 60
+    while changed_pixels(before_3d, after_3d := view_pixels(page)) <= 300:
+        assert time.monotonic() < deadline, "the 3D view never showed the turned beam"
+    (screenshots / "3d-before.png").write_bytes(before_3d)
+    (screenshots / "3d-after-step.png").write_bytes(after_3d)
+    drawn = api.get("/api/viz").json()["hub_angle"]
+    # (Where it is now: the step's 0.3 rad, or elsewhere if a starved loop FAULTed meanwhile
+    # and the hub coasted — either way turned, and drawn where the loop says it is.)
+    now = api.get("/api/state").json()["sample"]["hub_angle"]
+    assert abs(drawn) > 0.15 and abs(drawn - now) < 0.01
+    # Still paused: the charts did not move on while the 3D view loaded.
+    assert operator.js("flexlab.state.view.t1") == frozen
+    assert operator.js("flexlab.ring.last('t')") > frozen
+    # viser's notice about software WebGL is right for a laptop but noise in the README.
+    notice = page.frame_locator("#viser").locator("[class*='Notification-closeButton']")
+    if notice.count():
+        notice.first.click()
+    shot = screenshots / "02-operator-after-step.png"
+    page.screenshot(path=str(shot))
+    save_readme_shot(shot)
+    page.click("#pause")  # live again
+    expect(page.locator("#pause")).to_have_attribute("aria-pressed", "false")
+    page.click("#view-toggle")  # 3D off again for the tests that follow
+
+    listed = f"document.querySelector(\"#runs-body tr[data-run-id='{run_id}']\") !== null"
+    operator.wait(listed)
+    viewer.wait(listed)
+    row = page.locator(f"#runs-body tr[data-run-id='{run_id}']")
+    expect(row).to_contain_text("strain feedback")
+
+    phase("runs list, plot, CSV")
+    # Its plot against the reference, and its CSV.
+    row.get_by_role("button", name="Plot").click()
+    expect(page.locator("#run-plot-section")).to_be_visible(timeout=20_000)
+    expect(page.locator("#run-plot-caption")).to_contain_text("kv=1.3", timeout=20_000)
+    with page.expect_download() as download:
+        row.get_by_role("link", name="CSV").click()
+    csv_text = Path(download.value.path()).read_text()
+    header, *lines = csv_text.strip().splitlines()
+    assert header.split(",")[:2] == ["t", "hub_angle"]
+    meta = api.get(f"/api/runs/{run_id}").json()
+    assert len(lines) == meta["n_samples"] > 100
+    # The gain change went to the loop during the run: the run's record has it.
+    changes = [e.get("changed") for e in meta["events"] if e["kind"] == "gains"]
+    assert {"kp": kp_live} in changes, meta["events"]
+    page.locator("#run-plot-section").scroll_into_view_if_needed()
+    page.screenshot(path=str(screenshots / "03-run-plot.png"))
+    viewer.page.screenshot(path=str(screenshots / "04-viewer-after-run.png"))
+    assert operator.errors == [] and viewer.errors == []
+
+
+def start_run(operator: Console, api: httpx.Client, attempts: int = 3) -> int:
+    """Press Run (from IDLE, resetting a FAULT or ESTOP first); returns the recorded run id.
+
+    On this shared test machine the loop may be starved into a FAULT right at the start (the
+    supervisor counts overruns, or a long stall under torque bends the simulated beam too
+    far); then Run is pressed again, at most ``attempts`` times. Every such FAULT is reported
+    if none of the attempts keeps running.
+    """
+    page = operator.page
+    token = operator.js("sessionStorage.getItem('flexlab.lease.token')")
+    auth = {"Authorization": f"Bearer {token}"}
+    faults = []
+    for _ in range(attempts):
+        if server_mode(api) != "IDLE":
+            page.click("#reset")
+            wait_server(api, lambda a: server_mode(a) == "IDLE", 10, "reset to IDLE")
+        state = api.get("/api/state").json()
+        if abs(state["sample"]["hub_angle"]) > 3.0:
+            # After a FAULT the hub coasts on and may end beyond the ±2π limit, which no
+            # reset clears: rebuild the simulated rig (PUT /api/model), then let the loop run
+            # 1.5 s so that the rebuild's own overruns leave the supervisor's 1 s window.
+            r = api.put("/api/model", json={}, headers=auth)
+            assert r.status_code == 200, r.text
+            ready = api.get("/api/state").json()["sample"]["t"] + 1.5
+            wait_server(api, loop_time_past(ready), 20, "loop running after the rebuild")
+        page.click("#run")
+        wait_server(api, lambda a: server_mode(a) != "IDLE", 30, "run started")
+        # The recorder opens the run's files a moment after the loop started it.
+        wait_server(
+            api,
+            lambda a: (
+                (st := a.get("/api/state").json())["mode"] != "RUNNING"
+                or st["run"].get("recorded_run_id") is not None
+            ),
+            10,
+            "run recorded",
+        )
+        state = api.get("/api/state").json()
+        if state["mode"] == "RUNNING":
+            return int(state["run"]["recorded_run_id"])
+        faults.append(state["reason"])
+    raise AssertionError(f"every run faulted at once (loop starved?): {faults}")
+
+
+def test_space_bar_estop_stops_the_run_within_one_second(
+    operator: Console, api: httpx.Client, screenshots: Path
+) -> None:
+    operator.page.fill("#run-duration", "")
+    start_run(operator, api)
+    page = operator.page
+    # Focus the Run button: space must e-stop, never click the focused button.
+    page.focus("#run")
+    start = time.monotonic()
+    page.keyboard.press("Space")
+    elapsed = wait_server(api, lambda a: server_mode(a) == "ESTOP", 1.0, "ESTOP after space")
+    assert time.monotonic() - start < 1.0, elapsed
+    expect(page.locator("#mode-text")).to_have_text("ESTOP")
+    state = api.get("/api/state").json()
+    assert state["sample"]["torque"] == 0.0
+    page.screenshot(path=str(screenshots / "05-estop.png"))
+    # A run cannot start again until reset: the server refuses and the page says why.
+    # (Chromium logs the refused request as a console error: expected here, so not kept.)
+    with page.expect_console_message(lambda m: "409" in m.text) as refused:
+        page.click("#run")
+    operator.errors.remove(refused.value.text)
+    expect(page.locator("#toast.show.error")).to_be_visible()
+    assert server_mode(api) == "ESTOP"
+
+
+def test_viewer_estop_button_stops_the_operators_run(
+    operator: Console, viewer: Console, api: httpx.Client
+) -> None:
+    start_run(operator, api)
+    expect(viewer.page.locator("#mode-text")).to_have_text("RUNNING", timeout=20_000)
+    # A real mouse click at the button (not Playwright's click, which first waits for the
+    # element to look stable), timed from the press to the server's ESTOP.
+    box = viewer.page.locator("#estop").bounding_box()
+    assert box is not None
+    start = time.monotonic()
+    viewer.page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    wait_server(api, lambda a: server_mode(a) == "ESTOP", 1.0, "ESTOP from the viewer")
+    assert time.monotonic() - start < 1.0
+    expect(operator.page.locator("#mode-text")).to_have_text("ESTOP", timeout=10_000)
+
+
+def test_release_hands_the_rig_back(
+    operator: Console, viewer: Console, api: httpx.Client, screenshots: Path
+) -> None:
+    operator.page.click("#reset")
+    wait_server(api, lambda a: server_mode(a) == "IDLE", 10, "reset to IDLE")
+    operator.page.click("#lease-release")
+    operator.wait("document.body.dataset.lease === 'free'")
+    assert api.get("/api/lease").json()["held"] is False
+    expect(viewer.page.locator("#lease-status")).to_contain_text("Nobody", timeout=10_000)
+    expect(operator.page.locator("#run")).to_be_disabled()
+    # Both tabs kept drawing to the end. (How fast they draw is a measurement, not a pass
+    # mark: it is written next to the screenshots for bench/RESULTS.md.)
+    figures = {}
+    for name, tab in (("operator", operator), ("viewer", viewer)):
+        frames = tab.js("flexlab.stats.chartFrames")
+        tab.wait(f"flexlab.stats.chartFrames > {frames} + 3")
+        figures[name] = tab.js("({...flexlab.stats, drawMsMedian: flexlab.drawMsMedian()})")
+    (screenshots.parent / "console-stats.json").write_text(json.dumps(figures, indent=2))
+    assert operator.errors == [] and viewer.errors == []
