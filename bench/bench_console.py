@@ -20,13 +20,12 @@ from pathlib import Path
 import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests" / "e2e"))
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests" / "e2e"))
 
 from bench_simulate import write_section  # noqa: E402
 from browser_harness import (  # noqa: E402
     CHROMIUM_ARGS,
-    LECTURER_TOKEN,
     niced_chromium,
     start_server,
     stop_server,
@@ -57,7 +56,7 @@ def main() -> None:
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        server = start_server(Path(tmp), lecturer_token=LECTURER_TOKEN)
+        server = start_server(Path(tmp))
         try:
             _start_sine(server.url)
             with sync_playwright() as pw:

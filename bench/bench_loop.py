@@ -45,6 +45,27 @@ def _steal_ms() -> float:
         return float("nan")
 
 
+def _loop_thread_wait_ms(loop: ControlLoop | LoopProcess) -> float:
+    """Run-queue wait of the loop's thread so far [ms] (/proc/.../schedstat, field 2): the
+    time this guest's own scheduler kept it from running. The loop thread is the one with the
+    most CPU time of its process (it spins)."""
+    if isinstance(loop, LoopProcess):
+        tasks = [
+            f"/proc/{loop._proc.pid}/task/{t}" for t in os.listdir(f"/proc/{loop._proc.pid}/task")
+        ]
+    else:
+        tasks = [f"/proc/self/task/{loop._thread.native_id}"]
+    best = (-1, 0)
+    for task in tasks:
+        try:
+            with open(f"{task}/schedstat") as f:
+                run_ns, wait_ns, _ = (int(x) for x in f.read().split())
+        except (OSError, ValueError):
+            continue
+        best = max(best, (run_ns, wait_ns))
+    return best[1] / 1e6
+
+
 def _measure(kind: str, spin_s: float, busy: bool, seconds: float) -> dict:
     all_cpus = os.sched_getaffinity(0)
     stop = threading.Event()
@@ -65,9 +86,9 @@ def _measure(kind: str, spin_s: float, busy: bool, seconds: float) -> dict:
             t.start()
         loop.run()
         before = loop.status()["timing"]
-        steal0 = _steal_ms()
+        steal0, wait0 = _steal_ms(), _loop_thread_wait_ms(loop)
         time.sleep(seconds)  # the benchmark's measuring window, not a synchronisation
-        steal = _steal_ms() - steal0
+        steal, wait = _steal_ms() - steal0, _loop_thread_wait_ms(loop) - wait0
         after = loop.status()
     finally:
         stop.set()
@@ -84,6 +105,7 @@ def _measure(kind: str, spin_s: float, busy: bool, seconds: float) -> dict:
         "cycles": t["cycles"] - before["cycles"],
         "mode": after["mode"],
         "steal_ms": steal,
+        "wait_ms": wait,
     }
 
 
@@ -106,17 +128,20 @@ def main() -> None:
     args = ap.parse_args()
     lines = [
         "| configuration | period error p50 [ms] | p99 [ms] | max [ms] | exec p50 [ms] "
-        "| exec p99 [ms] | overruns | p99 vs baseline | host steal [ms] |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| exec p99 [ms] | overruns | p99 vs baseline | loop thread run-queue wait [ms] "
+        "| host steal, both CPUs [ms] |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     base = None
+    results = {}
     for label, kind, spin, busy in CONFIGS:
         r = _measure(kind, spin, busy, args.seconds)
+        results[(kind, busy)] = r
         base = base or r["p99"]
         lines.append(
             f"| {label} | {r['p50'] * 1e3:.3f} | {r['p99'] * 1e3:.3f} | {r['max'] * 1e3:.2f} | "
             f"{r['exec_p50'] * 1e3:.3f} | {r['exec_p99'] * 1e3:.3f} | {r['overruns']} | "
-            f"{r['p99'] / base:.2f} | {r['steal_ms']:.0f} |"
+            f"{r['p99'] / base:.2f} | {r['wait_ms']:.1f} | {r['steal_ms']:.0f} |"
         )
         print(lines[-1], flush=True)
     header = (
@@ -124,8 +149,28 @@ def main() -> None:
         f"2-core machine, {time.strftime('%Y-%m-%d')}. Period error = cycle start − deadline."
     )
     print(header)
+    idle, loaded = results[("process, isolated", False)], results[("process, isolated", True)]
+
+    def verdict(r: dict, p99_ms: float) -> str:
+        ok = r["p99"] * 1e3 <= p99_ms and r["overruns"] == 0
+        return (
+            f"{'met' if ok else '**not met**'} (p99 {r['p99'] * 1e3:.3f} ms, "
+            f"{r['overruns']} overruns, host steal {r['steal_ms']:.0f} ms, loop thread "
+            f"run-queue wait {r['wait_ms']:.1f} ms)"
+        )
+
+    goals = (
+        "Goals (issue 3), the server's configuration (process on its own CPU): idle, p99 ≤ 0.2 "
+        f"ms and zero overruns — {verdict(idle, 0.2)}; beside two busy threads, p99 ≤ 0.5 ms "
+        f"and zero overruns — {verdict(loaded, 0.5)}. Host steal is the time the hypervisor "
+        "ran something else on this VM's CPUs (/proc/stat); the run-queue wait is the time "
+        "this guest's own scheduler kept the loop thread waiting (/proc/<pid>/task/<tid>/"
+        "schedstat). A stall that neither explains is the guest's; one the steal column "
+        "accounts for, while the thread's own wait stays near zero, is the host's."
+    )
+    print(goals)
     if args.write:
-        write_section("Control loop", header + "\n\n" + "\n".join(lines))
+        write_section("Control loop", header + "\n\n" + "\n".join(lines) + "\n\n" + goals)
 
 
 if __name__ == "__main__":

@@ -165,7 +165,7 @@ def rest_load(url: str, token: str, seconds: float, rate: float, out: mp.Queue) 
     calls = [
         ("GET", "/api/state", None),
         ("GET", "/api/controller", None),
-        ("PATCH", "/api/controller/gains", {"gains": {"kp": 1.5}}),
+        ("PATCH", "/api/controller/gains", {"gains": {"amplitude": 0.0}}),  # open_loop at 0 N m
         ("GET", "/api/runs", None),
     ]
     lat: list[float] = []
@@ -309,7 +309,8 @@ def main() -> None:
     lines = [
         "| stream clients (+ REST 20/s) | loop period error p50 / p99 / max [ms] | p99 vs idle "
         "| cycles run / due | latency p50 / p99 [ms] | frames/s per client (min) "
-        "| frames lost | REST p50 / p99 [ms] | CPU server / loop [%] | run ended (attempts) |",
+        "| frames lost | REST p50 / p99 [ms] (errors) | CPU server / loop [%] "
+        "| run ended (attempts) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -317,7 +318,11 @@ def main() -> None:
         ratio = f"{r['pe_p99'] / base['pe_p99']:.2f}" if base else "-"
         lat = f"{r['lat_p50'] * 1e3:.1f} / {r['lat_p99'] * 1e3:.1f}" if r["clients"] else "-"
         fps = f"{r['fps_mean']:.1f} ({r['fps_min']:.1f})" if r["clients"] else "-"
-        rest = f"{r['rest_p50'] * 1e3:.1f} / {r['rest_p99'] * 1e3:.1f}" if r["clients"] else "-"
+        rest = (
+            f"{r['rest_p50'] * 1e3:.1f} / {r['rest_p99'] * 1e3:.1f} ({r['rest_errors']})"
+            if r["clients"]
+            else "-"
+        )
         lines.append(
             f"| {label} | {r['pe_p50'] * 1e3:.3f} / {r['pe_p99'] * 1e3:.3f} / "
             f"{r['pe_max'] * 1e3:.2f} | {ratio} | {r['cycles']} / {r['expected']} | {lat} | "
@@ -330,7 +335,7 @@ def main() -> None:
         "One server process (loop in its own process pinned to the last CPU, sim rig, viser "
         f"scene on, stream at {args.stream_hz:g} frames/s), the open-loop law at zero torque, "
         f"{args.seconds:.0f} s recorded run per row; clients and REST load in separate "
-        "processes on the same 2-core machine, placed by the OS (shared with other jobs: "
+        "processes on the same 2-core machine, placed by the OS ("
         f"load average {load_start:.1f} at the start, "
         f"{load[0]:.1f} at the end), {time.strftime('%Y-%m-%d')}. Period error = cycle start "
         "− its deadline, from every cycle of the run's CSV; latency = arrival at the client − "

@@ -430,6 +430,10 @@ class ControlLoop:
     def run_info(self) -> dict[str, Any]:
         return {k: v for k, v in self._run.items() if k != "t0"}
 
+    def backend_stats(self) -> dict[str, Any]:
+        """The backend's own counters (a serial rig's ``link_stats``; empty for the sim)."""
+        return dict(getattr(self.backend, "link_stats", {}) or {})
+
     @property
     def stats_shm_name(self) -> str | None:
         """Shared-memory name of the timing statistics (``shared_ring=True``), else None."""

@@ -312,6 +312,10 @@ class LoopProcess:
             status["t"] = float(latest[self.layout.index["t"]])
         return status
 
+    def backend_stats(self) -> dict[str, Any]:
+        """The backend's own counters, from the child (see ``ControlLoop.backend_stats``)."""
+        return self._call("backend_stats")
+
     def kill(self, reason: str) -> None:
         if self._proc is not None and self._proc.is_alive():
             self._proc.kill()

@@ -66,6 +66,7 @@ Clock = Literal["realtime", "virtual", "lockstep"]
 EMULATOR_RATES_HZ = (250, 500, 1000, 2000, 4000, 5000, 8000, 10000)
 _TX_CAP = 8192  # [bytes] emulated UART transmit buffer; frames beyond it are dropped
 _CATCH_UP_LIMIT_S = 0.2  # [s] further behind than this, the tick schedule jumps
+_TICK_SPIN_S = 3e-4  # [s] the device thread polls (spins) this long before each tick
 
 
 class DeviceEmulator:
@@ -561,8 +562,11 @@ class DeviceEmulator:
                     timeout = min(timeout, 0.0005)
                 master = self._master
                 fds = [self._wake_r] + ([master] if master is not None else [])
+            # Sleep until shortly before the tick, then poll: a VM wakes a sleeper up to ~1 ms
+            # late, which a 1 kHz board cannot afford (an MCU's timer interrupt is exact).
+            wait = timeout - _TICK_SPIN_S
             try:
-                ready, _, _ = select.select(fds, [], [], max(0.0, timeout))
+                ready, _, _ = select.select(fds, [], [], wait if wait > 0 else 0.0)
             except (OSError, ValueError):
                 ready = []
             if self._wake_r in ready:
@@ -715,6 +719,7 @@ def run_emulator(
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
         except (OSError, ValueError):
             pass
+    sys.setswitchinterval(2e-4)  # a thread holding the GIL yields it to the device thread fast
     gc.collect()
     gc.freeze()  # startup objects (numpy, scipy, the model) never trigger a long collection
     try:

@@ -39,6 +39,10 @@ class LiveServer:
     proc: subprocess.Popen[bytes]
     env: dict[str, str] = field(default_factory=dict)
 
+    def tail(self, n: int = 3000) -> str:
+        """The end of the server's log (for an assertion's message)."""
+        return (self.data_dir / "server.log").read_text(errors="replace")[-n:]
+
     @property
     def ws_url(self) -> str:
         return self.url.replace("http://", "ws://") + "/api/stream"
@@ -89,10 +93,7 @@ def start_server(data_dir: Path, **settings: str) -> LiveServer:
     with httpx.Client(timeout=1.0) as client:
         while True:
             if proc.poll() is not None:
-                raise RuntimeError(
-                    f"server exited with {proc.returncode}:\n"
-                    + (data_dir / "server.log").read_text(errors="replace")[-3000:]
-                )
+                raise RuntimeError(f"server exited with {proc.returncode}:\n{server.tail()}")
             try:
                 if client.get(url + "/api/health").status_code == 200:
                     return server
@@ -100,7 +101,7 @@ def start_server(data_dir: Path, **settings: str) -> LiveServer:
                 pass
             if time.monotonic() > deadline:
                 server.stop()
-                raise RuntimeError("server did not become healthy within 30 s")
+                raise RuntimeError(f"server not healthy within 120 s:\n{server.tail()}")
             time.sleep(0.05)
 
 
