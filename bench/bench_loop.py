@@ -45,25 +45,24 @@ def _steal_ms() -> float:
         return float("nan")
 
 
-def _loop_thread_wait_ms(loop: ControlLoop | LoopProcess) -> float:
-    """Run-queue wait of the loop's thread so far [ms] (/proc/.../schedstat, field 2): the
-    time this guest's own scheduler kept it from running. The loop thread is the one with the
-    most CPU time of its process (it spins)."""
-    if isinstance(loop, LoopProcess):
-        tasks = [
-            f"/proc/{loop._proc.pid}/task/{t}" for t in os.listdir(f"/proc/{loop._proc.pid}/task")
-        ]
-    else:
-        tasks = [f"/proc/self/task/{loop._thread.native_id}"]
-    best = (-1, 0)
-    for task in tasks:
-        try:
-            with open(f"{task}/schedstat") as f:
-                run_ns, wait_ns, _ = (int(x) for x in f.read().split())
-        except (OSError, ValueError):
-            continue
-        best = max(best, (run_ns, wait_ns))
-    return best[1] / 1e6
+def _loop_thread(loop: ControlLoop | LoopProcess) -> str:
+    """/proc path of the loop's thread: for a LoopProcess the child's thread with the most CPU
+    time (it spins)."""
+    if not isinstance(loop, LoopProcess):
+        return f"/proc/self/task/{loop._thread.native_id}"
+    root = f"/proc/{loop._proc.pid}/task"
+    tasks = [f"{root}/{t}" for t in os.listdir(root)]
+    return max(tasks, key=lambda task: _schedstat(task)[0])
+
+
+def _schedstat(task: str) -> tuple[int, int]:
+    """(run time, run-queue wait) of a thread so far [ns]."""
+    try:
+        with open(f"{task}/schedstat") as f:
+            run_ns, wait_ns, _ = (int(x) for x in f.read().split())
+        return run_ns, wait_ns
+    except (OSError, ValueError):
+        return -1, 0
 
 
 def _measure(kind: str, spin_s: float, busy: bool, seconds: float) -> dict:
@@ -86,9 +85,11 @@ def _measure(kind: str, spin_s: float, busy: bool, seconds: float) -> dict:
             t.start()
         loop.run()
         before = loop.status()["timing"]
-        steal0, wait0 = _steal_ms(), _loop_thread_wait_ms(loop)
+        # Run-queue wait: the time this guest's scheduler kept the loop thread from running.
+        task = _loop_thread(loop)
+        steal0, wait0 = _steal_ms(), _schedstat(task)[1]
         time.sleep(seconds)  # the benchmark's measuring window, not a synchronisation
-        steal, wait = _steal_ms() - steal0, _loop_thread_wait_ms(loop) - wait0
+        steal, wait = _steal_ms() - steal0, (_schedstat(task)[1] - wait0) / 1e6
         after = loop.status()
     finally:
         stop.set()

@@ -150,8 +150,8 @@ def report(rt_lock: dict, rt_stream: dict, runs: dict[str, list[dict]], seconds:
         f"`bench/bench_serial.py`: SerialRig ↔ pty ↔ emulator process (`hw.emulator`, device "
         f"thread SCHED_FIFO), Python {platform.python_version()}, {os.cpu_count()} CPUs, "
         f"{time.strftime('%Y-%m-%d')}; load average at the end of the run "
-        f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (a shared VM: other sessions' test "
-        "suites ran alongside, so the p99s and the stale reads are largely theirs).",
+        f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (the benchmark's own processes "
+        "make about 1.5; more means other work shared the VM and owns part of the p99s).",
         "",
         "| round trip, COMMAND → echoing SAMPLE | p50 [µs] | p99 [µs] | max [µs] |",
         "|---|---|---|---|",

@@ -37,6 +37,7 @@ __all__ = ["LoopProcess"]
 
 _CTX = mp.get_context("spawn")  # fork is unsafe beside uvicorn's and viser's threads
 _SWITCH_INTERVAL_S = 2e-4
+_READ_ONLY = frozenset({"status", "backend_stats", "run_info"})
 
 
 def _child_main(
@@ -225,6 +226,11 @@ class LoopProcess:
             except (EOFError, OSError, BrokenPipeError) as exc:
                 self._dead_reason = f"the control loop process died ({exc})"
                 raise LoopCommandError("conflict", self._dead_reason) from exc
+            finally:
+                if method not in _READ_ONLY:
+                    # The command may be applied before the loop publishes the cycle's status
+                    # version: the next status() must ask the child, whatever the version says.
+                    self._status_cache = None
         if kind == "ok":
             return payload
         if kind == "cmd_error":

@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import math
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -289,5 +290,33 @@ def test_estop_does_not_wait_behind_a_slow_command() -> None:
         assert proc.alive
         done.wait(30)
         assert proc.status()["mode"] == "ESTOP"
+    finally:
+        proc.shutdown()
+
+
+def test_process_status_is_current_after_every_command_and_timing_is_shared() -> None:
+    """status() asks the child only when the published status version moved, but a command's
+    effect is visible in the very next status(); timing comes from shared memory."""
+    lenient = SafetyLimits(max_consecutive_overruns=10**6, max_overruns_per_second=10**6)
+    proc = LoopProcess(
+        functools.partial(SimRig, clock="realtime"), rate_hz=1000.0, spin_s=0.0, limits=lenient
+    )
+    try:
+        for kp in (1.0, 1.5, 2.0, 2.5):
+            proc.set_controller("joint_pd", {"kp": kp, "kd": 0.6})
+            assert proc.status()["controller"]["gains"]["kp"] == kp
+            proc.set_gains({"kp": kp + 0.1})
+            assert proc.status()["controller"]["gains"]["kp"] == kp + 0.1
+        proc.run()
+        assert proc.status()["mode"] == "RUNNING"
+        proc.stop()
+        st = proc.status()
+        assert st["mode"] == "IDLE" and st["transitions"][-1]["to"] == "IDLE"
+        # Timing: computed in this process from the child's shared statistics, and current.
+        cycles = st["timing"]["cycles"]
+        deadline = time.monotonic() + 10.0
+        while proc.status()["timing"]["cycles"] <= cycles + 10:
+            assert time.monotonic() < deadline, "the loop's cycle count did not move"
+        assert proc.status()["timing"]["exec_time_p99_s"] > 0.0
     finally:
         proc.shutdown()

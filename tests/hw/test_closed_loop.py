@@ -142,7 +142,9 @@ def test_serial_loop_at_1_khz_holds_the_step(emulator: EmulatorProcess) -> None:
         finally:
             loop.shutdown()
 
-    realtime(attempt, period)
+    # Six tries, not three: on a 2-vCPU VM about half the 3 s runs at 1 kHz meet the premise
+    # (no party more than half a period late); only those are judged, a late one is retried.
+    realtime(attempt, period, tries=6)
     assert emulator.status()["output_torque_nm"] == 0.0  # shut down leaves the board safe
 
 
