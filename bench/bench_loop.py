@@ -169,6 +169,21 @@ def main() -> None:
         "schedstat). A stall that neither explains is the guest's; one the steal column "
         "accounts for, while the thread's own wait stays near zero, is the host's."
     )
+    guest = max(idle["wait_ms"], loaded["wait_ms"]) < 1.0
+    goals += (
+        "\n\nWhat the rows show: beside busy Python threads a loop thread is hopeless (the "
+        "GIL); spinning the end of each period removes the sleep's overshoot; a process of its "
+        "own keeps the spin and the server's threads out of each other's GIL, and the server "
+        "runs it pinned to a CPU of its own (`FLEXLAB_LOOP_ISOLATE_CPU`). "
+        + (
+            "In the last two rows the loop thread never waited for this guest's CPU (run-queue "
+            "wait under 1 ms in the minute), so their overruns are stalls from outside the "
+            "guest: the hypervisor running other work on this VM's vCPUs."
+            if guest
+            else "In the last two rows the guest's own scheduler kept the loop thread waiting "
+            "too: see the run-queue column."
+        )
+    )
     print(goals)
     if args.write:
         write_section("Control loop", header + "\n\n" + "\n".join(lines) + "\n\n" + goals)
