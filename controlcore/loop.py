@@ -67,11 +67,11 @@ class LoopStats:
     """Rolling timing statistics of the last cycles, one row per cycle in a ``SampleRing``.
 
     Row: (period error [s], execution time [s], cycles so far, overruns so far, status
-    version: commands applied + supervisor transitions, so a reader knows whether the rest of
-    the status can have changed without asking the loop). The loop
-    writes; any thread — or, with ``shared=True``, any process — summarises, so that a
-    ``LoopProcess`` parent computes the percentiles itself instead of making the loop's
-    process hold its GIL for them (a 60,000-cycle percentile takes milliseconds).
+    version = commands applied + supervisor transitions, which tells a reader whether the rest
+    of the status can have changed without asking the loop). The loop writes; any thread — or,
+    with ``shared=True``, any process — summarises, so a ``LoopProcess`` parent computes the
+    percentiles itself instead of making the loop's process hold its GIL for them (over 60,000
+    cycles they take milliseconds).
     """
 
     WIDTH = 5
