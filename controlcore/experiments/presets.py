@@ -159,23 +159,16 @@ def fig7_open_loop_bending(duration: float = 10.0) -> PresetOutput:
     return PresetOutput(metrics, fig, setup)
 
 
-def fig8_fft(duration: float = 10.0) -> PresetOutput:
-    """Fig. 8: amplitude spectrum of the Fig. 7 tip deflection, with its three peaks."""
-    res, setup = _servo_run(duration)
+def _tip_spectrum(res, search_max_hz: float, plot_max_hz: float, title: str):
+    """Amplitude spectrum of a run's tip deflection, its three largest peaks below
+    ``search_max_hz``, and a semilog figure of it up to ``plot_max_hz`` [Hz]."""
     spec = amplitude_spectrum(res.tip_deflection, res.t[1] - res.t[0], pad=4)
     peaks = find_peaks(
-        spec, 3, min_hz=0.5, max_hz=60.0, min_separation_hz=1.0, min_relative_height=1e-5
+        spec, 3, min_hz=0.5, max_hz=search_max_hz, min_separation_hz=1.0, min_relative_height=1e-5
     )
-    model_hz = servo_held_hub_frequencies()[:3]
-    metrics = {
-        "peak_frequencies_hz": [p.frequency_hz for p in peaks],
-        "peak_amplitudes_m": [p.amplitude for p in peaks],
-        "model_frequencies_hz": model_hz,
-        "frequency_resolution_hz": 1.0 / duration,
-    }
     fig = Figure(figsize=(8, 4.5), layout="constrained")
     ax = fig.subplots()
-    keep = spec.frequencies_hz <= 30.0
+    keep = spec.frequencies_hz <= plot_max_hz
     ax.semilogy(spec.frequencies_hz[keep], spec.amplitude[keep] * 1e3, "b-", lw=1)
     for p in peaks:
         ax.annotate(
@@ -184,12 +177,27 @@ def fig8_fft(duration: float = 10.0) -> PresetOutput:
             textcoords="offset points",
             xytext=(4, 6),
         )
-    for f in (1.98, 8.6, 19.07):
-        ax.axvline(f, color="r", ls=":", lw=0.8)
     ax.set_xlabel("frequency [Hz]")
     ax.set_ylabel("tip deflection amplitude [mm]")
-    ax.set_title("Fig. 8 (sim): spectrum, hub on a servo (red dotted: the paper's peaks)")
+    ax.set_title(title)
     ax.grid(True, alpha=0.3, which="both")
+    metrics = {
+        "peak_frequencies_hz": [p.frequency_hz for p in peaks],
+        "peak_amplitudes_m": [p.amplitude for p in peaks],
+    }
+    return metrics, fig, ax
+
+
+def fig8_fft(duration: float = 10.0) -> PresetOutput:
+    """Fig. 8: amplitude spectrum of the Fig. 7 tip deflection, with its three peaks."""
+    res, setup = _servo_run(duration)
+    metrics, fig, ax = _tip_spectrum(
+        res, 60.0, 30.0, "Fig. 8 (sim): spectrum, hub on a servo (red dotted: the paper's peaks)"
+    )
+    metrics["model_frequencies_hz"] = servo_held_hub_frequencies()[:3]
+    metrics["frequency_resolution_hz"] = 1.0 / duration
+    for f in (1.98, 8.6, 19.07):
+        ax.axvline(f, color="r", ls=":", lw=0.8)
     return PresetOutput(metrics, fig, setup)
 
 
@@ -198,30 +206,10 @@ def fig8_hub_free_fft(duration: float = 10.0) -> PresetOutput:
     truth, design = _models()
     pulse = make_controller("open_loop", model=design, profile="pulse", amplitude=0.5)
     res = simulate(truth, pulse, None, duration)
-    spec = amplitude_spectrum(res.tip_deflection, res.t[1] - res.t[0], pad=4)
-    peaks = find_peaks(
-        spec, 3, min_hz=0.5, max_hz=100.0, min_separation_hz=1.0, min_relative_height=1e-5
+    metrics, fig, _ = _tip_spectrum(
+        res, 100.0, 60.0, "Hub free (0.5 N m, 50 ms pulse): the system modes, not Fig. 8's"
     )
-    metrics = {
-        "peak_frequencies_hz": [p.frequency_hz for p in peaks],
-        "peak_amplitudes_m": [p.amplitude for p in peaks],
-        "model_frequencies_hz": [float(w) / (2 * math.pi) for w in truth.system_omegas[:3]],
-    }
-    fig = Figure(figsize=(8, 4.5), layout="constrained")
-    ax = fig.subplots()
-    keep = spec.frequencies_hz <= 60.0
-    ax.semilogy(spec.frequencies_hz[keep], spec.amplitude[keep] * 1e3, "b-", lw=1)
-    for p in peaks:
-        ax.annotate(
-            f"{p.frequency_hz:.2f} Hz",
-            (p.frequency_hz, p.amplitude * 1e3),
-            textcoords="offset points",
-            xytext=(4, 6),
-        )
-    ax.set_xlabel("frequency [Hz]")
-    ax.set_ylabel("tip deflection amplitude [mm]")
-    ax.set_title("Hub free (0.5 N m, 50 ms pulse): the system modes, not Fig. 8's")
-    ax.grid(True, alpha=0.3, which="both")
+    metrics["model_frequencies_hz"] = [float(w) / (2 * math.pi) for w in truth.system_omegas[:3]]
     setup = {
         "rig": "paper rig, hub free",
         "controller": "open_loop",

@@ -11,6 +11,7 @@ import math
 import os
 import time
 import tty
+from collections.abc import Callable
 
 import pytest
 from hw_testkit import SERIAL_RATE_HZ, Timing, paced, realtime, wait_until
@@ -60,20 +61,28 @@ def test_a_healthy_link_counts_nothing_bad(serial_rig: SerialRig) -> None:
     assert 0 < stats["rtt_last_s"] < 0.05
 
 
-def test_silence_flags_the_reading_within_two_periods_and_zeroes_the_device(
-    emu: EmulatorProcess,
+def realtime_on_a_fresh_rig(
+    emu: EmulatorProcess, run: Callable[[SerialRig, EmulatorProcess], tuple[list[str], Timing]]
 ) -> None:
-    """Real time; the exact period-by-period version is in test_serial_lockstep.py."""
+    """``realtime`` over ``run(rig, emu)``, each try on a reset board and a new rig."""
 
     def attempt() -> tuple[list[str], Timing]:
         emu.command("reset")
         rig = SerialRig(emu.port, rate_hz=SERIAL_RATE_HZ)
         try:
-            return silence_run(rig, emu)
+            return run(rig, emu)
         finally:
             rig.close()
 
     realtime(attempt, 1.0 / SERIAL_RATE_HZ)
+
+
+def test_silence_flags_the_reading_within_two_periods_and_zeroes_the_device(
+    emu: EmulatorProcess,
+) -> None:
+    """Real time; the exact period-by-period version is in test_serial_lockstep.py."""
+
+    realtime_on_a_fresh_rig(emu, silence_run)
 
 
 def silence_run(rig: SerialRig, emu: EmulatorProcess) -> tuple[list[str], Timing]:
@@ -129,15 +138,7 @@ def silence_run(rig: SerialRig, emu: EmulatorProcess) -> tuple[list[str], Timing
 def test_corrupted_frames_are_rejected_counted_and_reading_continues(
     emu: EmulatorProcess,
 ) -> None:
-    def attempt() -> tuple[list[str], Timing]:
-        emu.command("reset")
-        rig = SerialRig(emu.port, rate_hz=SERIAL_RATE_HZ)
-        try:
-            return corruption_run(rig, emu)
-        finally:
-            rig.close()
-
-    realtime(attempt, 1.0 / SERIAL_RATE_HZ)
+    realtime_on_a_fresh_rig(emu, corruption_run)
 
 
 def corruption_run(rig: SerialRig, emu: EmulatorProcess) -> tuple[list[str], Timing]:
@@ -175,15 +176,7 @@ def corruption_run(rig: SerialRig, emu: EmulatorProcess) -> tuple[list[str], Tim
 
 
 def test_late_frames_are_counted_and_flagged(emu: EmulatorProcess) -> None:
-    def attempt() -> tuple[list[str], Timing]:
-        emu.command("reset")
-        rig = SerialRig(emu.port, rate_hz=SERIAL_RATE_HZ)
-        try:
-            return latency_run(rig, emu)
-        finally:
-            rig.close()
-
-    realtime(attempt, 1.0 / SERIAL_RATE_HZ)
+    realtime_on_a_fresh_rig(emu, latency_run)
 
 
 def latency_run(rig: SerialRig, emu: EmulatorProcess) -> tuple[list[str], Timing]:
@@ -253,15 +246,7 @@ def test_unplug_gives_a_clear_error_and_replug_a_clean_reconfigure(
 
 
 def test_a_stalled_host_trips_the_device_watchdog_after_50_ms(emu: EmulatorProcess) -> None:
-    def attempt() -> tuple[list[str], Timing]:
-        emu.command("reset")
-        rig = SerialRig(emu.port, rate_hz=SERIAL_RATE_HZ)
-        try:
-            return watchdog_run(rig, emu)
-        finally:
-            rig.close()
-
-    realtime(attempt, 1.0 / SERIAL_RATE_HZ)
+    realtime_on_a_fresh_rig(emu, watchdog_run)
 
 
 def watchdog_run(rig: SerialRig, emu: EmulatorProcess) -> tuple[list[str], Timing]:
