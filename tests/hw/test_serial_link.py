@@ -90,7 +90,7 @@ def silence_run(rig: SerialRig, emu: EmulatorProcess) -> tuple[list[str], Timing
     start(rig, torque=0.2)
     hold(rig, emu, 0.2)
     last_seq = rig.read().seq
-    last_fresh_t, flagged_t, repeats = time.monotonic(), None, 0
+    last_fresh_t, flagged_t, repeats, last_repeat_t = time.monotonic(), None, 0, None
     silence = emu.command("silence on")
     pacer = paced(period, 200)
     for _ in pacer:
@@ -103,6 +103,7 @@ def silence_run(rig: SerialRig, emu: EmulatorProcess) -> tuple[list[str], Timing
             last_fresh_t, last_seq, repeats = now, r.seq, 0
         else:
             repeats += 1
+            last_repeat_t = now
         rig.write(0.2)
     # Invariants: the silence is noticed, the device ends at zero torque, writes are
     # suppressed, and a link that stays silent is a lost device that reconfigures cleanly.
@@ -122,12 +123,17 @@ def silence_run(rig: SerialRig, emu: EmulatorProcess) -> tuple[list[str], Timing
     emu.command("silence off")
     rig.configure()
     assert not rig.read().status & DeviceStatus.STALE
-    # Timing: FAULT-worthy (STALE is in UNUSABLE_STATUS) on the second read after the last
-    # fresh sample, so at most one cycle ran on a repeated sample and the flag came within
-    # two periods of the last fresh one; the device applied the safe command on receipt.
+    # Timing: FAULT-worthy (STALE is in UNUSABLE_STATUS) once a sample is older than
+    # stale_after (1.5 periods), so a repeated sample ran unflagged only within that time of
+    # the last fresh one — one cycle at the nominal pace (more only if the pacer caught up
+    # on a late cycle) — and the flag came within two periods of the last fresh sample; the
+    # device applied the safe command on receipt.
     failures = []
-    if repeats > 1:
-        failures.append(f"{repeats} unflagged repeats before the flag")
+    if last_repeat_t is not None and last_repeat_t - last_fresh_t > rig.stale_after_s + SLACK_S:
+        failures.append(
+            f"{repeats} unflagged repeats, the last "
+            f"{(last_repeat_t - last_fresh_t) * 1e3:.1f} ms after the last fresh sample"
+        )
     if flagged_t - last_fresh_t > 2 * period + SLACK_S:
         failures.append(f"flagged {(flagged_t - last_fresh_t) * 1e3:.1f} ms after the last sample")
     if zero_t - flagged_t > transit + SLACK_S:
