@@ -1,5 +1,6 @@
-"""Fixtures of the browser tests (see ``browser_harness``): one real server per module, one
-headless chromium per session."""
+"""Fixtures of the browser tests (see ``browser_harness``): one real server and one headless
+chromium per module (closed with it, so that no browser idles beside the real-time tests that
+run after these)."""
 
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ def api(server: Server) -> Iterator[httpx.Client]:
         yield client
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser(tmp_path_factory: pytest.TempPathFactory) -> Iterator[object]:
     if not Path(CHROMIUM).exists():
         pytest.skip(f"no chromium at {CHROMIUM}")
