@@ -430,10 +430,6 @@ class ControlLoop:
     def run_info(self) -> dict[str, Any]:
         return {k: v for k, v in self._run.items() if k != "t0"}
 
-    def backend_stats(self) -> dict[str, Any]:
-        """The backend's own counters (a serial rig's ``link_stats``; empty for the sim)."""
-        return dict(getattr(self.backend, "link_stats", {}) or {})
-
     @property
     def stats_shm_name(self) -> str | None:
         """Shared-memory name of the timing statistics (``shared_ring=True``), else None."""
@@ -560,10 +556,8 @@ class ControlLoop:
         self.ring._rows[(self.ring.seq - 1) % self.ring.capacity, self._idx["exec_time"]] = (
             exec_time
         )
-        sup = self.supervisor
-        self._stats.record(
-            period_error, exec_time, overran, self._commands_applied + sup.transition_count
-        )
+        version = self._commands_applied + self.supervisor.transition_count
+        self._stats.record(period_error, exec_time, overran, version)
         self.supervisor.record_cycle(self._t, overran)
 
     # --- virtual time --------------------------------------------------------------------

@@ -37,7 +37,7 @@ __all__ = ["LoopProcess"]
 
 _CTX = mp.get_context("spawn")  # fork is unsafe beside uvicorn's and viser's threads
 _SWITCH_INTERVAL_S = 2e-4
-_READ_ONLY = frozenset({"status", "backend_stats", "run_info"})
+_READ_ONLY = frozenset({"status"})  # the calls that change nothing in the loop
 
 
 def _child_main(
@@ -317,10 +317,6 @@ class LoopProcess:
         if latest is not None:
             status["t"] = float(latest[self.layout.index["t"]])
         return status
-
-    def backend_stats(self) -> dict[str, Any]:
-        """The backend's own counters, from the child (see ``ControlLoop.backend_stats``)."""
-        return self._call("backend_stats")
 
     def kill(self, reason: str) -> None:
         if self._proc is not None and self._proc.is_alive():

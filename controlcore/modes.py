@@ -94,21 +94,9 @@ class ClampedFreeModes:
         object.__setattr__(self, "tip_slope", self.shape(np.array([self.length]), 1)[:, 0])
         object.__setattr__(self, "root_curvature", self.shape(np.array([0.0]), 2)[:, 0])
         object.__setattr__(self, "root_shear", self.shape(np.array([0.0]), 3)[:, 0])
-        for name in (
-            "beta_l",
-            "beta",
-            "alpha",
-            "mu",
-            "gamma",
-            "tip_slope",
-            "root_curvature",
-            "root_shear",
-            "_one_minus_sigma",
-            "_one_plus_sigma",
-            "_sigma",
-            "_scale",
-        ):
-            getattr(self, name).flags.writeable = False  # shared through clamped_free_modes
+        for value in vars(self).values():  # shared through clamped_free_modes: read-only
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False
 
     # Annotations for the attributes set in __post_init__ (frozen dataclass).
     beta_l: FloatArray = field(init=False, repr=False)
