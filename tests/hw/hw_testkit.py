@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import os
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -199,30 +197,3 @@ def realtime(
         f"machine too loaded for real-time bounds in {tries} runs ({last[1]}); "
         f"unjudged: {'; '.join(last[0])}"
     )
-
-
-@contextlib.contextmanager
-def board_and_host_on_separate_cpus(emu: object) -> Iterator[None]:
-    """The emulated board's threads on the first CPUs, the calling thread (and so a loop
-    thread it starts) on the last one, as a real board and its host are two machines.
-
-    Without this, on a 2-vCPU VM the board's SCHED_FIFO thread and the host's loop thread
-    can land on one CPU, and the board then preempts the loop every tick."""
-    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-    if len(cpus) < 2:
-        yield
-        return
-    pid = emu.proc.pid  # type: ignore[attr-defined]
-    tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
-    for tid in tids:
-        os.sched_setaffinity(tid, set(cpus[:-1]))
-    os.sched_setaffinity(0, {cpus[-1]})
-    try:
-        yield
-    finally:
-        os.sched_setaffinity(0, set(cpus))
-        for tid in tids:
-            try:
-                os.sched_setaffinity(tid, set(cpus))
-            except OSError:
-                pass  # the thread ended

@@ -9,13 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hw_testkit import (
-    SERIAL_RATE_HZ,
-    Timing,
-    paced,
-    realtime,
-    wait_until,
-)
+from hw_testkit import SERIAL_RATE_HZ, Timing, paced, realtime, wait_until
 
 from controlcore.analysis import step_metrics
 from controlcore.loop import ControlLoop
