@@ -1,10 +1,12 @@
 """Frame rate of the console's strip charts in headless Chromium (issue 6: ≥ 30 frames/s).
 
 A real server (sim rig, a 0.3 rad sine running) and Debian's chromium driven by Playwright, as
-in the browser tests. For each configuration one tab is opened and, after a 3 s warm-up, the
-page's own counters are read over a 5 s window: frames drawn per second and the median time
-the four charts took to draw one frame. The 2-D canvas's drawing time is the console's own
-cost; the frame rate is also bounded by the browser's compositing (software, here).
+in the browser tests. For each configuration one tab is opened and, after a warm-up (3 s; 10 s
+with the 3D view, whose frame pacer needs a few seconds to settle), the page's own counters
+are read over a 5 s window: chart frames drawn per second, the median time the four charts
+took to record one frame, and the frames the 3D view was let draw. The recording time is the
+console's script; the rest of a frame is the browser rasterising and compositing (in
+software, here).
 
 Run:  .venv/bin/python bench/bench_console.py [--write]
 """
@@ -70,31 +72,40 @@ def main() -> None:
                     page = ctx.new_page()
                     page.goto(server.url + "/")
                     page.wait_for_function("document.body.dataset.ready === '1'", timeout=60_000)
-                    time.sleep(3.0)  # warm-up (the 3D client loads), not a synchronisation
-                    f0 = page.evaluate("flexlab.stats.chartFrames")
-                    t0 = time.monotonic()
+                    # Warm-up (the 3D client loads, its pacer settles), not a synchronisation.
+                    time.sleep(10.0 if view_3d else 3.0)
+                    counts = "[flexlab.stats.chartFrames, flexlab.pacer.frames]"
+                    (f0, v0), t0 = page.evaluate(counts), time.monotonic()
                     time.sleep(5.0)  # the measuring window
-                    f1 = page.evaluate("flexlab.stats.chartFrames")
-                    fps = (f1 - f0) / (time.monotonic() - t0)
+                    (f1, v1), dt = page.evaluate(counts), time.monotonic() - t0
+                    fps, view_fps = (f1 - f0) / dt, (v1 - v0) / dt
                     draw = page.evaluate("flexlab.drawMsMedian()")
-                    rows.append((label, fps, draw))
-                    print(f"{label}: {fps:.1f} frames/s, draw median {draw:.1f} ms", flush=True)
+                    rows.append((label, fps, draw, view_fps if view_3d else None))
+                    print(f"{label}: {fps:.1f} frames/s, draw median {draw:.1f} ms, "
+                          f"3D view {view_fps:.1f} frames/s", flush=True)  # fmt: skip
                     ctx.close()
                 browser.close()
         finally:
             stop_server(server)
     lines = [
-        "| configuration (one tab, sine running) | chart frames/s | chart draw median [ms] |",
-        "|---|---|---|",
-        *(f"| {label} | {fps:.1f} | {draw:.1f} |" for label, fps, draw in rows),
+        "| configuration (one tab, sine running) | chart frames/s | chart script median [ms] "
+        "| 3D view frames/s |",
+        "|---|---|---|---|",
+        *(
+            f"| {label} | {fps:.1f} | {draw:.1f} | {'–' if v is None else f'{v:.1f}'} |"
+            for label, fps, draw, v in rows
+        ),
     ]
     header = (
         f"`bench/bench_console.py`: Debian chromium (headless, software compositing) on the same "
         f"2-vCPU machine as the server — pinned, as in the browser tests, to the CPU the control "
         f"loop leaves to the server — {time.strftime('%Y-%m-%d')}. Goal (issue 6): ≥ 30 "
-        "frames/s. The charts' own drawing is the median column; the rest of a frame is "
-        "Chromium rasterising and compositing the page in software, which grows with the "
-        "window's pixels and shares that one CPU with the server and SwiftShader's WebGL."
+        "frames/s. The script column is the charts' own JavaScript per frame; the rest of a "
+        "frame is Chromium rasterising and compositing the page in software, on that one CPU "
+        "with the server and SwiftShader's WebGL. The 3D view shares the page's renderer "
+        "thread; its frame pacer (`web/js/pacer.js`) lets it draw only as often as leaves the "
+        "charts their 30 frames/s, so on this machine without a GPU it draws less often than "
+        "the server's 30 updates/s; with hardware WebGL the pacer stays at the display rate."
     )
     print("\n".join(lines))
     if args.write:

@@ -430,3 +430,145 @@ def test_release_hands_the_rig_back(
         figures[name] = tab.js("({...flexlab.stats, drawMsMedian: flexlab.drawMsMedian()})")
     (screenshots.parent / "console-stats.json").write_text(json.dumps(figures, indent=2))
     assert operator.errors == [] and viewer.errors == []
+
+
+def module_page(browser: Browser, server: Server) -> tuple[Any, Page]:
+    """A bare page of the console's origin (its modules import from there), a 900×400 canvas."""
+    context = browser.new_context(viewport={"width": 900, "height": 400})
+    page = context.new_page()
+    page.goto(f"{server.url}/js/chart.js")
+    page.evaluate(
+        "document.body.innerHTML = "
+        '\'<canvas id="c" style="width:800px;height:300px;display:block"></canvas>\''
+    )
+    return context, page
+
+
+# Draws 10 s of one series at 1 kHz (8× more samples than pixel columns, so the dense path)
+# in pure red and returns, per plot column, the rows of red pixels and the rows where the
+# signal's min and max fall.
+DRAW_DENSE = """async ([freq, amp]) => {
+  const { SampleRing, StripChart } = await import('/js/chart.js');
+  const ring = new SampleRing(20000);
+  ring.setFields(['t', 'v']);
+  const rows = [];
+  const f = (i) => amp * Math.sin(2 * Math.PI * freq * i / 1000);
+  for (let i = 0; i < 10000; i++) rows.push([i / 1000, f(i)]);
+  ring.push(rows);
+  const chart = new StripChart(document.getElementById('c'), {
+    title: '', unit: '', minSpan: 0.1, series: [{ key: 'v', label: '', color: '#ff0000' }],
+  });
+  chart.draw(ring, 0, 10);
+  const r = chart.plotRect;
+  const { y0, y1 } = chart.lastExtent;
+  const px = chart.ctx.getImageData(0, 0, chart.canvas.width, chart.canvas.height);
+  const yPix = (v) => r.y + r.h - (v - y0) * r.h / (y1 - y0);
+  const out = [];
+  for (let c = 1; c < r.w - 1; c++) {
+    const x = Math.floor(r.x + c);
+    let top = Infinity, bot = -Infinity;
+    for (let y = Math.floor(r.y); y < r.y + r.h; y++) {
+      const k = 4 * (y * px.width + x);
+      if (px.data[k] > 180 && px.data[k + 1] < 90 && px.data[k + 2] < 90) {
+        top = Math.min(top, y); bot = Math.max(bot, y);
+      }
+    }
+    // The samples falling in this column.
+    let lo = Infinity, hi = -Infinity;
+    for (let i = 0; i < 10000; i++) {
+      const cx = Math.floor((i / 1000) * r.w / 10);
+      if (cx !== c) continue;
+      lo = Math.min(lo, f(i)); hi = Math.max(hi, f(i));
+    }
+    out.push([top, bot, yPix(hi), yPix(lo)]);
+  }
+  return out;
+}"""
+
+
+def test_a_dense_trace_is_drawn_unbroken_where_its_samples_are(
+    browser: Browser, server: Server
+) -> None:
+    context, page = module_page(browser, server)
+    try:
+        for freq in (0.5, 45.0):  # a slow move; the first mode at 45 Hz (0.6 periods a column)
+            top, bot, want_top, want_bot = np.array(
+                page.evaluate(DRAW_DENSE, [freq, 1.0]), dtype=float
+            ).T
+            # Every column is drawn: no gap in the line ...
+            assert np.isfinite(top).all(), f"{freq} Hz: {np.isinf(top).sum()} empty columns"
+            # ... it covers the span of the column's samples (to a pixel of antialiasing), so
+            # the 45 Hz mode shows as its envelope, not as one aliased sample per column ...
+            assert (top <= want_top + 1).all() and (bot >= want_bot - 1).all(), freq
+            # ... and reaches no further than the line's width past that span joined to the
+            # previous column's (the join keeps a steep edge unbroken).
+            join_top = np.minimum(want_top, np.r_[want_top[0], want_bot[:-1]])
+            join_bot = np.maximum(want_bot, np.r_[want_bot[0], want_top[:-1]])
+            assert (top >= join_top - 2.5).all() and (bot <= join_bot + 2.5).all(), freq
+    finally:
+        context.close()
+
+
+def test_the_3d_view_pacer_spaces_frames_cancels_and_adapts(
+    browser: Browser, server: Server
+) -> None:
+    context, page = module_page(browser, server)
+    try:
+        # The policy: back off while the page is below its goal, never below the floor, creep
+        # back up with room to spare, hold in between.
+        policy = page.evaluate(
+            """async () => {
+              const p = await import('/js/pacer.js');
+              return {
+                goal: p.CHART_GOAL_FPS, min: p.VIEW_FPS_MIN, max: p.VIEW_FPS_MAX,
+                starved: p.nextViewFps(60, 12), floor: p.nextViewFps(p.VIEW_FPS_MIN, 5),
+                roomy: p.nextViewFps(10, 59), top: p.nextViewFps(p.VIEW_FPS_MAX, 60),
+                between: p.nextViewFps(10, p.CHART_GOAL_FPS + 5),
+              };
+            }"""
+        )
+        assert policy["starved"] < 60 and policy["floor"] == policy["min"]
+        assert policy["roomy"] > 10 and policy["top"] == policy["max"]
+        assert policy["between"] == 10
+        # The gate on a same-origin frame's requestAnimationFrame: callbacks at most 10 times
+        # a second (their timestamps at least 1/10 s apart, less the gate's 2 ms slack), a
+        # cancelled callback never runs, and the frame's own loop keeps running.
+        page.evaluate(
+            """async () => {
+              const { FramePacer } = await import('/js/pacer.js');
+              const frame = document.createElement('iframe');
+              document.body.appendChild(frame);
+              const pacer = new FramePacer({ fps: 10, adaptive: false });
+              if (!pacer.attach(frame.contentWindow)) throw new Error('not attached');
+              const w = frame.contentWindow;
+              window.stamps = [];
+              window.cancelledRan = false;
+              const id = w.requestAnimationFrame(() => { window.cancelledRan = true; });
+              w.cancelAnimationFrame(id);
+              const loop = (now) => { window.stamps.push(now); w.requestAnimationFrame(loop); };
+              w.requestAnimationFrame(loop);
+              window.pacer = pacer;
+            }"""
+        )
+        page.wait_for_function("window.stamps.length >= 8", polling=100, timeout=30_000)
+        stamps = np.array(page.evaluate("window.stamps"))
+        assert np.diff(stamps).min() >= 100 - 2 - 1e-6
+        assert page.evaluate("window.cancelledRan") is False
+        assert page.evaluate("window.pacer.frames") >= len(stamps)
+    finally:
+        context.close()
+
+
+def test_the_console_paces_its_3d_view(browser: Browser, server: Server) -> None:
+    """`?view_fps=` fixes the cap; the console attaches its pacer to viser's own frame."""
+    c = Console(browser, server.url)
+    try:
+        c.page.goto(f"{server.url}/?view_fps=5")
+        c.wait("document.body.dataset.ready === '1'", timeout=60_000)
+        c.wait("flexlab.pacer.win !== null && flexlab.pacer.frames > 3", timeout=60_000)
+        assert c.js("flexlab.pacer.win === document.querySelector('#viser').contentWindow")
+        assert c.js("[flexlab.pacer.fps, flexlab.pacer.adaptive]") == [5, False]
+        expect(c.page.locator("#stats")).to_contain_text("3D ≤ 5 fps")
+        assert c.errors == []
+    finally:
+        c.close()

@@ -388,13 +388,17 @@ export class StripChart extends CanvasPlot {
     const xs = r.w / (t1 - t0);
     const ys = r.h / (y1 - y0);
     const yb = r.y + r.h;
+    const width = s.width ?? 2;
+    if (i1 - i0 > r.w * 1.5 && !s.dash) {
+      this.fillEnvelope(tcol, col, k, cap, st, i0, i1, t0, xs, ys, y0, yb, width, s.color);
+      return;
+    }
     ctx.strokeStyle = s.color;
-    ctx.lineWidth = s.width ?? 2;
     ctx.setLineDash(s.dash || []);
     ctx.lineJoin = "round";
     ctx.beginPath();
-    const n = i1 - i0;
-    if (n <= r.w * 1.5) {
+    if (i1 - i0 <= r.w * 1.5) {
+      ctx.lineWidth = width;
       for (let i = i0; i < i1; i++) {
         const j = (st + i) % cap;
         const x = r.x + (tcol[j] - t0) * xs;
@@ -403,50 +407,87 @@ export class StripChart extends CanvasPlot {
         else ctx.lineTo(x, y);
       }
     } else {
-      // Min/max per pixel column.
+      // A dashed dense series (the reference): one point per pixel column, stroked as a
+      // one-pixel line, which a software rasteriser draws an order of magnitude faster than
+      // a wide one.
+      ctx.lineWidth = 1;
       let colX = -1;
-      let mn = 0;
-      let mx = 0;
-      let started = false;
-      const flush = () => {
-        const x = r.x + colX + 0.5;
-        const a = yb - (mn - y0) * ys;
-        const b = yb - (mx - y0) * ys;
-        if (!started) {
-          ctx.moveTo(x, a);
-          started = true;
-        } else ctx.lineTo(x, a);
-        if (b !== a) ctx.lineTo(x, b);
-      };
       for (let i = i0; i < i1; i++) {
         const j = (st + i) % cap;
         const cx = Math.floor((tcol[j] - t0) * xs);
-        const v = col[j] * k;
-        if (cx !== colX) {
-          if (colX >= 0 || started) flush();
-          colX = cx;
-          mn = v;
-          mx = v;
-        } else {
-          if (v < mn) mn = v;
-          if (v > mx) mx = v;
-        }
+        if (cx === colX) continue;
+        colX = cx;
+        const y = yb - (col[j] * k - y0) * ys;
+        if (i === i0) ctx.moveTo(r.x + cx + 0.5, y);
+        else ctx.lineTo(r.x + cx + 0.5, y);
       }
-      flush();
     }
     ctx.stroke();
     ctx.setLineDash([]);
   }
 
-  /** Time at a client x coordinate, or null outside the plot. */
-  timeAt(clientX) {
-    if (!this.lastExtent) return null;
-    const rect = this.canvas.getBoundingClientRect();
+  /**
+   * More samples than pixel columns: fill, column by column, the span [min, max] of the
+   * column's samples widened to the line width, as one polygon (the upper edge left to right,
+   * the lower edge back). It looks like the stroked line it replaces, shows a fast
+   * oscillation as its envelope, and costs a fraction of a wide stroke's rasterisation (a
+   * 2-px stroke of the min/max zig-zag took most of a frame in software-rendered Chromium).
+   */
+  fillEnvelope(tcol, col, k, cap, st, i0, i1, t0, xs, ys, y0, yb, width, color) {
     const r = this.plotRect;
-    const x = clientX - rect.left - r.x;
-    if (x < 0 || x > r.w) return null;
-    const { t0, t1 } = this.lastExtent;
-    return t0 + (x / r.w) * (t1 - t0);
+    const n = Math.ceil(r.w) + 1;
+    const top = this.envTop?.length === n ? this.envTop : (this.envTop = new Float64Array(n));
+    const bot = this.envBot?.length === n ? this.envBot : (this.envBot = new Float64Array(n));
+    top.fill(Infinity);
+    bot.fill(-Infinity);
+    for (let i = i0; i < i1; i++) {
+      const j = (st + i) % cap;
+      const cx = Math.floor((tcol[j] - t0) * xs);
+      if (cx < 0 || cx >= n) continue;
+      const y = yb - (col[j] * k - y0) * ys;
+      if (y < top[cx]) top[cx] = y;
+      if (y > bot[cx]) bot[cx] = y;
+    }
+    // Widen each column to meet its left neighbour, so that a steep edge stays unbroken.
+    let havePrev = false;
+    let pTop = 0;
+    let pBot = 0;
+    for (let c = 0; c < n; c++) {
+      if (top[c] === Infinity) continue;
+      const t = top[c];
+      const b = bot[c];
+      if (havePrev) {
+        if (pBot < t) top[c] = pBot;
+        if (pTop > b) bot[c] = pTop;
+      }
+      havePrev = true;
+      pTop = t;
+      pBot = b;
+    }
+    const half = width / 2;
+    const ctx = this.ctx;
+    ctx.fillStyle = color;
+    ctx.beginPath();
+    // Each column exactly one pixel wide, so that what is drawn in a column is its samples.
+    let first = -1;
+    let last = -1;
+    for (let c = 0; c < n; c++) {
+      if (top[c] === Infinity) continue;
+      if (first < 0) {
+        first = c;
+        ctx.moveTo(r.x + c, top[c] - half);
+      } else ctx.lineTo(r.x + c, top[c] - half);
+      ctx.lineTo(r.x + c + 1, top[c] - half);
+      last = c;
+    }
+    if (first < 0) return;
+    for (let c = last; c >= first; c--) {
+      if (top[c] === Infinity) continue;
+      ctx.lineTo(r.x + c + 1, bot[c] + half);
+      ctx.lineTo(r.x + c, bot[c] + half);
+    }
+    ctx.closePath();
+    ctx.fill();
   }
 }
 

@@ -3,6 +3,7 @@
 import { Api, ApiError } from "./api.js";
 import { LinePlot, SampleRing, StripChart } from "./chart.js";
 import { plainText, resolveRef, SchemaForm, schemaFields } from "./forms.js";
+import { FramePacer, VIEW_FPS_MAX } from "./pacer.js";
 import { LiveStream } from "./stream.js";
 
 const MODES = ["IDLE", "RUNNING", "FAULT", "ESTOP"];
@@ -34,10 +35,16 @@ const state = {
 };
 
 // Numbers for tests and for the curious (window.flexlab.stats in the console).
-const stats = { chartFrames: 0, chartFps: 0, stream: null, lastDrawMs: 0, seenModes: {} };
+const stats = { chartFrames: 0, chartFps: 0, pageFps: 0, stream: null, lastDrawMs: 0, seenModes: {} };
+// ?view_fps=N fixes the 3D view's frame-rate cap; without it the cap adapts (see pacer.js).
+const viewFpsParam = Number(new URLSearchParams(location.search).get("view_fps"));
+const pacer = viewFpsParam > 0
+  ? new FramePacer({ fps: Math.min(viewFpsParam, VIEW_FPS_MAX), adaptive: false })
+  : new FramePacer();
 window.flexlab = {
   state,
   stats,
+  pacer,
   ring,
   /** The streamed value of `field` at the first sample with t >= `t` (NaN if none yet). */
   valueAt(field, t) {
@@ -619,8 +626,13 @@ const MAX_FPS = Math.max(1, Number(new URLSearchParams(location.search).get("fps
 let fpsWindow = [];
 let lastDraw = -Infinity;
 const drawTimes = []; // [ms] the charts' own drawing time, last 240 frames
+const pageWindow = [];
 function drawLoop(now) {
   requestAnimationFrame(drawLoop);
+  // The page's own frame rate, whatever ?fps= lets the charts draw: what the pacer watches.
+  pageWindow.push(now);
+  while (pageWindow.length && pageWindow[0] < now - 1000) pageWindow.shift();
+  stats.pageFps = pageWindow.length;
   if (now - lastDraw < 1000 / MAX_FPS - 2) return;
   lastDraw = now;
   const [src, t0, t1] = currentWindow();
@@ -642,7 +654,8 @@ function updateReadouts() {
   if (now - lastReadout < 150) return;
   lastReadout = now;
   const s = stream.stats;
-  $("#stats").textContent = `charts ${stats.chartFps} fps · stream ${s.fps} frames/s${s.lostFrames ? ` · ${s.lostFrames} lost` : ""}`;
+  const capped = state.view3d && pacer.win && pacer.fps < VIEW_FPS_MAX ? ` · 3D ≤ ${pacer.fps} fps` : "";
+  $("#stats").textContent = `charts ${stats.chartFps} fps · stream ${s.fps} frames/s${s.lostFrames ? ` · ${s.lostFrames} lost` : ""}${capped}`;
   if (!ring.length) return;
   const deg = (rad) => ((rad * 180) / Math.PI).toFixed(1);
   const hub = ring.last("hub_angle");
@@ -950,6 +963,10 @@ async function main() {
   $("#zoom-reset").addEventListener("click", resetZoom);
   $("#runs-refresh").addEventListener("click", loadRuns);
   $("#view-toggle").addEventListener("click", () => setView3d(!state.view3d));
+  // Pace the 3D view from its first frame on (its client reads requestAnimationFrame per call).
+  $("#viser").addEventListener("load", (e) => {
+    if (e.target.getAttribute("src") !== "about:blank") pacer.attach(e.target.contentWindow);
+  });
   buildCharts();
   runPlot = new LinePlot($("#run-plot"), { title: "Hub and tip angle against the reference", unit: "rad", minSpan: 0.1 });
   modePlot = new LinePlot($("#mode-plot"), { title: "Clamped-free mode shapes φᵢ(r)", unit: "φ(L) = ±1", xLabel: "r [m]" });
@@ -960,6 +977,9 @@ async function main() {
   await refreshLease();
   await Promise.all([loadAll(), loadModel(), loadRuns(), pollState()]);
   setInterval(pollState, 1000);
+  setInterval(() => {
+    if (state.view3d && pacer.win && !document.hidden) pacer.adapt(stats.pageFps);
+  }, 1000);
   setInterval(refreshLease, 3000);
   setInterval(loadRuns, 15000);
   window.addEventListener("resize", () => {
