@@ -6,6 +6,13 @@ p99 / max, the execution time p50 / p99 and the overruns. "busy" adds two CPU-bo
 threads to the process that owns the loop (as uvicorn and viser will be). The idle thread
 loop with sleep-only pacing is the baseline the others are compared with.
 
+The floor: a process that does nothing but read the clock in a tight loop, pinned where the
+server pins the loop, idle and beside the same busy threads. A jump of the clock between two
+reads is time this machine did not run it. Where a jump spans two deadlines of a 1 kHz grid, an
+ideal loop on that CPU (one that needs no time at all for a cycle) would have started its
+cycle after the next deadline: an overrun, whatever its code. Those counts are what "zero
+overruns" is up against.
+
 Run:  .venv/bin/python bench/bench_loop.py [--seconds 60] [--write]
 """
 
@@ -13,6 +20,8 @@ from __future__ import annotations
 
 import argparse
 import functools
+import gc
+import multiprocessing as mp
 import os
 import sys
 import threading
@@ -63,6 +72,52 @@ def _schedstat(task: str) -> tuple[int, int]:
         return run_ns, wait_ns
     except (OSError, ValueError):
         return -1, 0
+
+
+def _clock_gaps(cpu: int, seconds: float, conn: object) -> None:
+    """Child: read the clock in a tight loop on ``cpu``; send every gap over 0.1 ms as
+    (start, end) since the first read [s]."""
+    os.sched_setaffinity(0, {cpu})
+    gc.disable()  # nothing here allocates containers; no collection may pause the probe
+    clock = time.perf_counter_ns
+    gaps = []
+    start = last = clock()
+    end = last + int(seconds * 1e9)
+    while last < end:
+        now = clock()
+        if now - last > 100_000:
+            gaps.append((last, now))
+        last = now
+    conn.send([((a - start) * 1e-9, (b - start) * 1e-9) for a, b in gaps])  # type: ignore[attr-defined]
+
+
+def _floor(busy: bool, seconds: float) -> dict:
+    """Stalls a do-nothing process sees on the loop's CPU, the server's threads elsewhere."""
+    all_cpus = sorted(os.sched_getaffinity(0))
+    cpu = all_cpus[-1]
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    proc = ctx.Process(target=_clock_gaps, args=(cpu, seconds, child), daemon=True)
+    stop = threading.Event()
+    threads = [threading.Thread(target=_busy, args=(stop,), daemon=True) for _ in range(2 * busy)]
+    steal0 = _steal_ms()
+    try:
+        os.sched_setaffinity(0, set(all_cpus) - {cpu} or {cpu})
+        for t in threads:
+            t.start()
+        proc.start()
+        gaps = parent.recv()
+        proc.join()
+    finally:
+        stop.set()
+        os.sched_setaffinity(0, set(all_cpus))
+    period = 1e-3
+    return {
+        "over_0.5ms": sum(b - a > 0.5e-3 for a, b in gaps),
+        "ideal_overruns": sum(int(b // period) - int(a // period) >= 2 for a, b in gaps),
+        "longest": max((b - a for a, b in gaps), default=0.0),
+        "steal_ms": _steal_ms() - steal0,
+    }
 
 
 def _measure(kind: str, spin_s: float, busy: bool, seconds: float) -> dict:
@@ -150,6 +205,19 @@ def main() -> None:
         f"2-core machine, {time.strftime('%Y-%m-%d')}. Period error = cycle start − deadline."
     )
     print(header)
+    floor_lines = [
+        "| probe on the loop's CPU (no loop) | stalls > 0.5 ms | an ideal 1 kHz loop's overruns "
+        "| longest stall [ms] | host steal, both CPUs [ms] |",
+        "|---|---|---|---|---|",
+    ]
+    floors = {}
+    for label, busy in (("idle", False), ("2 busy threads in the parent", True)):
+        f = floors[busy] = _floor(busy, args.seconds)
+        floor_lines.append(
+            f"| {label} | {f['over_0.5ms']} | {f['ideal_overruns']} | {f['longest'] * 1e3:.2f} | "
+            f"{f['steal_ms']:.0f} |"
+        )
+        print(floor_lines[-1], flush=True)
     idle, loaded = results[("process, isolated", False)], results[("process, isolated", True)]
 
     def verdict(r: dict, p99_ms: float) -> str:
@@ -183,6 +251,26 @@ def main() -> None:
             else "In the last two rows the guest's own scheduler kept the loop thread waiting "
             "too: see the run-queue column."
         )
+    )
+    f_idle, f_busy = floors[False]["ideal_overruns"], floors[True]["ideal_overruns"]
+    goals += (
+        f"\n\nThe floor ({args.seconds:.0f} s each, same CPUs): a process that only reads the "
+        "clock in a tight loop, pinned where the server pins the loop, was stalled so that an "
+        f"ideal 1 kHz loop (no time per cycle) would have overrun {f_idle} times idle and "
+        f"{f_busy} times beside the busy threads (longest stalls "
+        f"{floors[False]['longest'] * 1e3:.2f} and {floors[True]['longest'] * 1e3:.2f} ms); "
+        f"the loop overran {idle['overruns']} and {loaded['overruns']} times in the same two "
+        "conditions, in other minutes. A stall shorter than a period still makes a real loop "
+        "late when it falls near the end of one. "
+        + (
+            "Zero overruns therefore needs a CPU that is not taken away (a dedicated core, or "
+            "a real-time kernel on bare metal), which this VM did not give."
+            if f_idle and f_busy
+            else "Where the floor is zero and the loop still overran, a sub-period stall met "
+            "the loop's own cycle time, or the overrun is the loop's own."
+        )
+        + "\n\n"
+        + "\n".join(floor_lines)
     )
     print(goals)
     if args.write:
