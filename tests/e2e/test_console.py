@@ -572,3 +572,51 @@ def test_the_console_paces_its_3d_view(browser: Browser, server: Server) -> None
         assert c.errors == []
     finally:
         c.close()
+
+
+def test_chart_ticks_give_a_scale_and_titles_leave_room_for_the_legend(
+    browser: Browser, server: Server
+) -> None:
+    context, page = module_page(browser, server)
+    try:
+        ticks = page.evaluate(
+            """async () => {
+              const { niceTicks } = await import('/js/chart.js');
+              return [niceTicks(0, 10, 5), niceTicks(-0.55, 0.55, 2), niceTicks(-3.1, 2.9, 4)];
+            }"""
+        )
+        assert ticks[0] == [0, 2, 4, 6, 8, 10]
+        for (lo, hi), t in zip([(-0.55, 0.55), (-3.1, 2.9)], ticks[1:], strict=True):
+            steps = np.diff(t)
+            assert len(t) >= 2 and lo <= t[0] and t[-1] <= hi, t  # a scale, inside the range
+            assert np.allclose(steps, steps[0])
+            mantissa = steps[0] / 10 ** np.floor(np.log10(steps[0]))
+            assert any(np.isclose(mantissa, m) for m in (1, 2, 2.5, 5)), t
+        # A 560-px chart with a long title and a three-entry legend: the title is shortened,
+        # and the title, its unit and the legend fit side by side in the plot's width.
+        fit = page.evaluate(
+            """async () => {
+              const { SampleRing, StripChart } = await import('/js/chart.js');
+              const c = document.getElementById('c');
+              c.style.width = '560px';
+              const ring = new SampleRing(100);
+              ring.setFields(['t', 'a', 'b', 'c']);
+              ring.push([[0, 0.1, 0.2, 0.3], [1, 0.2, 0.3, 0.4]]);
+              const chart = new StripChart(c, {
+                title: 'Hub angle, tip angle and reference', unit: 'rad', minSpan: 0.2,
+                series: ['a', 'b', 'c'].map(k => ({ key: k, label: k, color: '#00f' })),
+              });
+              chart.draw(ring, 0, 1);
+              const ctx = chart.ctx;
+              ctx.font = `600 ${chart.font}`;
+              const title = chart.fitted.text;
+              const titleW = ctx.measureText(title).width;
+              ctx.font = chart.smallFont;
+              const unitW = ctx.measureText('[rad]').width + 8;
+              return { title, used: titleW + unitW + chart.legendRoom, width: chart.plotRect.w };
+            }"""
+        )
+        assert fit["title"].endswith("…") and fit["title"].startswith("Hub angle")
+        assert fit["used"] <= fit["width"], fit
+    finally:
+        context.close()

@@ -6,17 +6,23 @@
 
 const DPR_MAX = 2;
 
-/** Ticks at 1, 2, 5 × 10^k covering [lo, hi], about `count` of them. */
+/** Ticks at 1, 2, 2.5, 5 × 10^k covering [lo, hi], about `count` of them and at least two
+ * (one tick alone gives no scale). */
 export function niceTicks(lo, hi, count = 5) {
   if (!(hi > lo)) return [lo];
   const raw = (hi - lo) / Math.max(1, count);
   const mag = 10 ** Math.floor(Math.log10(raw));
-  const step = [1, 2, 2.5, 5, 10].map((m) => m * mag).find((s) => s >= raw) ?? 10 * mag;
-  const out = [];
-  for (let v = Math.ceil(lo / step) * step; v <= hi + step * 1e-9; v += step) {
-    out.push(Math.abs(v) < step * 1e-9 ? 0 : v);
+  const steps = [0.5, 1, 2, 2.5, 5, 10].map((m) => m * mag);
+  let k = steps.findIndex((s) => s >= raw);
+  if (k < 0) k = steps.length - 1;
+  for (; ; k--) {
+    const step = steps[k];
+    const out = [];
+    for (let v = Math.ceil(lo / step) * step; v <= hi + step * 1e-9; v += step) {
+      out.push(Math.abs(v) < step * 1e-9 ? 0 : v);
+    }
+    if (out.length >= 2 || k === 0) return out;
   }
-  return out;
 }
 
 export function formatTick(v, span) {
@@ -108,6 +114,7 @@ class CanvasPlot {
     this.ctx = canvas.getContext("2d");
     this.margin = { left: 64, right: 12, top: 30, bottom: 26, ...(opts.margin || {}) };
     this.title = opts.title || "";
+    this.legendRoom = 0; // [px] kept free for the legend at the right of the title line
     this.unit = opts.unit || "";
     this.font = opts.font || "15px system-ui, 'DejaVu Sans', sans-serif";
     this.smallFont = opts.smallFont || "13px system-ui, 'DejaVu Sans', sans-serif";
@@ -223,13 +230,49 @@ class CanvasPlot {
     ctx.fillStyle = "#1f2328";
     ctx.textAlign = "left";
     ctx.textBaseline = "alphabetic";
-    ctx.fillText(this.title, r.x, r.y - 9);
+    const title = this.fittedTitle(r.w - this.legendRoom);
+    ctx.fillText(title, r.x, r.y - 9);
     if (this.unit) {
-      const tw = ctx.measureText(this.title).width;
+      const tw = ctx.measureText(title).width;
       ctx.font = this.smallFont;
       ctx.fillStyle = "#57606a";
       ctx.fillText(`[${this.unit}]`, r.x + tw + 8, r.y - 9);
     }
+  }
+
+  /** The title, shortened with "…" so that it and its unit fit in `room` px (cached). */
+  fittedTitle(room) {
+    if (this.fitted?.room === room) return this.fitted.text;
+    const ctx = this.ctx;
+    const unitWidth = () => {
+      if (!this.unit) return 0;
+      ctx.font = this.smallFont;
+      const w = ctx.measureText(`[${this.unit}]`).width + 8;
+      ctx.font = `600 ${this.font}`;
+      return w;
+    };
+    const avail = room - unitWidth() - 16;
+    let text = this.title;
+    if (ctx.measureText(text).width > avail) {
+      let words = this.title.split(" ");
+      const tooWide = () => ctx.measureText(`${words.join(" ")}…`).width > avail;
+      while (words.length > 1 && tooWide()) words = words.slice(0, -1);
+      text = `${words.join(" ").replace(/[,;:]$/, "")}…`;
+    }
+    this.fitted = { room, text };
+    return text;
+  }
+
+  /** Width [px] the legend of `entries` takes along the title line (see drawLegend). */
+  legendWidth(entries) {
+    const ctx = this.ctx;
+    ctx.font = this.smallFont;
+    let w = 0;
+    for (const e of entries) {
+      const text = e.value === undefined ? e.label : `${e.label} ${e.value}`;
+      w += ctx.measureText(text).width + 34;
+    }
+    return w;
   }
 
   xPix(v, x0, x1) {
@@ -333,6 +376,9 @@ export class StripChart extends CanvasPlot {
     const fixed = this.fixedRange ? this.fixedRange() : null;
     const [y0, y1] = fixed || this.range.fit(lo, hi);
     this.lastExtent = { t0, t1, y0, y1 };
+    // Room for the legend at its widest value (a stable width: the title does not flicker).
+    const widest = `-88.${"8".repeat(this.digits)}`;
+    this.legendRoom = this.legendWidth(this.series.map((s) => ({ label: s.label, value: widest })));
     this.drawFrame(t0, t1, y0, y1, { xLabel: "t [s]", hlines: this.hlines() });
     const ctx = this.ctx;
     ctx.save();
