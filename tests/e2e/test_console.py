@@ -432,8 +432,9 @@ def test_release_hands_the_rig_back(
     assert operator.errors == [] and viewer.errors == []
 
 
-def module_page(browser: Browser, server: Server) -> tuple[Any, Page]:
-    """A bare page of the console's origin (its modules import from there), a 900×400 canvas."""
+@pytest.fixture
+def module_page(browser: Browser, server: Server) -> Iterator[Page]:
+    """A bare page of the console's origin (its modules import from there), a 800×300 canvas."""
     context = browser.new_context(viewport={"width": 900, "height": 400})
     page = context.new_page()
     page.goto(f"{server.url}/js/chart.js")
@@ -441,7 +442,8 @@ def module_page(browser: Browser, server: Server) -> tuple[Any, Page]:
         "document.body.innerHTML = "
         '\'<canvas id="c" style="width:800px;height:300px;display:block"></canvas>\''
     )
-    return context, page
+    yield page
+    context.close()
 
 
 # Draws 10 s of one series at 1 kHz (8× more samples than pixel columns, so the dense path)
@@ -486,77 +488,67 @@ DRAW_DENSE = """async ([freq, amp]) => {
 }"""
 
 
-def test_a_dense_trace_is_drawn_unbroken_where_its_samples_are(
-    browser: Browser, server: Server
-) -> None:
-    context, page = module_page(browser, server)
-    try:
-        for freq in (0.5, 45.0):  # a slow move; the first mode at 45 Hz (0.6 periods a column)
-            top, bot, want_top, want_bot = np.array(
-                page.evaluate(DRAW_DENSE, [freq, 1.0]), dtype=float
-            ).T
-            # Every column is drawn: no gap in the line ...
-            assert np.isfinite(top).all(), f"{freq} Hz: {np.isinf(top).sum()} empty columns"
-            # ... it covers the span of the column's samples (to a pixel of antialiasing), so
-            # the 45 Hz mode shows as its envelope, not as one aliased sample per column ...
-            assert (top <= want_top + 1).all() and (bot >= want_bot - 1).all(), freq
-            # ... and reaches no further than the line's width past that span joined to the
-            # previous column's (the join keeps a steep edge unbroken).
-            join_top = np.minimum(want_top, np.r_[want_top[0], want_bot[:-1]])
-            join_bot = np.maximum(want_bot, np.r_[want_bot[0], want_top[:-1]])
-            assert (top >= join_top - 2.5).all() and (bot <= join_bot + 2.5).all(), freq
-    finally:
-        context.close()
+def test_a_dense_trace_is_drawn_unbroken_where_its_samples_are(module_page: Page) -> None:
+    page = module_page
+    for freq in (0.5, 45.0):  # a slow move; the first mode at 45 Hz (0.6 periods a column)
+        top, bot, want_top, want_bot = np.array(
+            page.evaluate(DRAW_DENSE, [freq, 1.0]), dtype=float
+        ).T
+        # Every column is drawn: no gap in the line ...
+        assert np.isfinite(top).all(), f"{freq} Hz: {np.isinf(top).sum()} empty columns"
+        # ... it covers the span of the column's samples (to a pixel of antialiasing), so
+        # the 45 Hz mode shows as its envelope, not as one aliased sample per column ...
+        assert (top <= want_top + 1).all() and (bot >= want_bot - 1).all(), freq
+        # ... and reaches no further than the line's width past that span joined to the
+        # previous column's (the join keeps a steep edge unbroken).
+        join_top = np.minimum(want_top, np.r_[want_top[0], want_bot[:-1]])
+        join_bot = np.maximum(want_bot, np.r_[want_bot[0], want_top[:-1]])
+        assert (top >= join_top - 2.5).all() and (bot <= join_bot + 2.5).all(), freq
 
 
-def test_the_3d_view_pacer_spaces_frames_cancels_and_adapts(
-    browser: Browser, server: Server
-) -> None:
-    context, page = module_page(browser, server)
-    try:
-        # The policy: back off while the page is below its goal, never below the floor, creep
-        # back up with room to spare, hold in between.
-        policy = page.evaluate(
-            """async () => {
-              const p = await import('/js/pacer.js');
-              return {
-                goal: p.CHART_GOAL_FPS, min: p.VIEW_FPS_MIN, max: p.VIEW_FPS_MAX,
-                starved: p.nextViewFps(60, 12), floor: p.nextViewFps(p.VIEW_FPS_MIN, 5),
-                roomy: p.nextViewFps(10, 59), top: p.nextViewFps(p.VIEW_FPS_MAX, 60),
-                between: p.nextViewFps(10, p.CHART_GOAL_FPS + 5),
-              };
-            }"""
-        )
-        assert policy["starved"] < 60 and policy["floor"] == policy["min"]
-        assert policy["roomy"] > 10 and policy["top"] == policy["max"]
-        assert policy["between"] == 10
-        # The gate on a same-origin frame's requestAnimationFrame: callbacks at most 10 times
-        # a second (their timestamps at least 1/10 s apart, less the gate's 2 ms slack), a
-        # cancelled callback never runs, and the frame's own loop keeps running.
-        page.evaluate(
-            """async () => {
-              const { FramePacer } = await import('/js/pacer.js');
-              const frame = document.createElement('iframe');
-              document.body.appendChild(frame);
-              const pacer = new FramePacer({ fps: 10, adaptive: false });
-              if (!pacer.attach(frame.contentWindow)) throw new Error('not attached');
-              const w = frame.contentWindow;
-              window.stamps = [];
-              window.cancelledRan = false;
-              const id = w.requestAnimationFrame(() => { window.cancelledRan = true; });
-              w.cancelAnimationFrame(id);
-              const loop = (now) => { window.stamps.push(now); w.requestAnimationFrame(loop); };
-              w.requestAnimationFrame(loop);
-              window.pacer = pacer;
-            }"""
-        )
-        page.wait_for_function("window.stamps.length >= 8", polling=100, timeout=30_000)
-        stamps = np.array(page.evaluate("window.stamps"))
-        assert np.diff(stamps).min() >= 100 - 2 - 1e-6
-        assert page.evaluate("window.cancelledRan") is False
-        assert page.evaluate("window.pacer.frames") >= len(stamps)
-    finally:
-        context.close()
+def test_the_3d_view_pacer_spaces_frames_cancels_and_adapts(module_page: Page) -> None:
+    page = module_page
+    # The policy: back off while the page is below its goal, never below the floor, creep
+    # back up with room to spare, hold in between.
+    policy = page.evaluate(
+        """async () => {
+          const p = await import('/js/pacer.js');
+          return {
+            goal: p.CHART_GOAL_FPS, min: p.VIEW_FPS_MIN, max: p.VIEW_FPS_MAX,
+            starved: p.nextViewFps(60, 12), floor: p.nextViewFps(p.VIEW_FPS_MIN, 5),
+            roomy: p.nextViewFps(10, 59), top: p.nextViewFps(p.VIEW_FPS_MAX, 60),
+            between: p.nextViewFps(10, p.CHART_GOAL_FPS + 5),
+          };
+        }"""
+    )
+    assert policy["starved"] < 60 and policy["floor"] == policy["min"]
+    assert policy["roomy"] > 10 and policy["top"] == policy["max"]
+    assert policy["between"] == 10
+    # The gate on a same-origin frame's requestAnimationFrame: callbacks at most 10 times
+    # a second (their timestamps at least 1/10 s apart, less the gate's 2 ms slack), a
+    # cancelled callback never runs, and the frame's own loop keeps running.
+    page.evaluate(
+        """async () => {
+          const { FramePacer } = await import('/js/pacer.js');
+          const frame = document.createElement('iframe');
+          document.body.appendChild(frame);
+          const pacer = new FramePacer({ fps: 10, adaptive: false });
+          if (!pacer.attach(frame.contentWindow)) throw new Error('not attached');
+          const w = frame.contentWindow;
+          window.stamps = [];
+          window.cancelledRan = false;
+          const id = w.requestAnimationFrame(() => { window.cancelledRan = true; });
+          w.cancelAnimationFrame(id);
+          const loop = (now) => { window.stamps.push(now); w.requestAnimationFrame(loop); };
+          w.requestAnimationFrame(loop);
+          window.pacer = pacer;
+        }"""
+    )
+    page.wait_for_function("window.stamps.length >= 8", polling=100, timeout=30_000)
+    stamps = np.array(page.evaluate("window.stamps"))
+    assert np.diff(stamps).min() >= 100 - 2 - 1e-6
+    assert page.evaluate("window.cancelledRan") is False
+    assert page.evaluate("window.pacer.frames") >= len(stamps)
 
 
 def test_the_console_paces_its_3d_view(browser: Browser, server: Server) -> None:
@@ -575,48 +567,45 @@ def test_the_console_paces_its_3d_view(browser: Browser, server: Server) -> None
 
 
 def test_chart_ticks_give_a_scale_and_titles_leave_room_for_the_legend(
-    browser: Browser, server: Server
+    module_page: Page,
 ) -> None:
-    context, page = module_page(browser, server)
-    try:
-        ticks = page.evaluate(
-            """async () => {
-              const { niceTicks } = await import('/js/chart.js');
-              return [niceTicks(0, 10, 5), niceTicks(-0.55, 0.55, 2), niceTicks(-3.1, 2.9, 4)];
-            }"""
-        )
-        assert ticks[0] == [0, 2, 4, 6, 8, 10]
-        for (lo, hi), t in zip([(-0.55, 0.55), (-3.1, 2.9)], ticks[1:], strict=True):
-            steps = np.diff(t)
-            assert len(t) >= 2 and lo <= t[0] and t[-1] <= hi, t  # a scale, inside the range
-            assert np.allclose(steps, steps[0])
-            mantissa = steps[0] / 10 ** np.floor(np.log10(steps[0]))
-            assert any(np.isclose(mantissa, m) for m in (1, 2, 2.5, 5)), t
-        # A 560-px chart with a long title and a three-entry legend: the title is shortened,
-        # and the title, its unit and the legend fit side by side in the plot's width.
-        fit = page.evaluate(
-            """async () => {
-              const { SampleRing, StripChart } = await import('/js/chart.js');
-              const c = document.getElementById('c');
-              c.style.width = '560px';
-              const ring = new SampleRing(100);
-              ring.setFields(['t', 'a', 'b', 'c']);
-              ring.push([[0, 0.1, 0.2, 0.3], [1, 0.2, 0.3, 0.4]]);
-              const chart = new StripChart(c, {
-                title: 'Hub angle, tip angle and reference', unit: 'rad', minSpan: 0.2,
-                series: ['a', 'b', 'c'].map(k => ({ key: k, label: k, color: '#00f' })),
-              });
-              chart.draw(ring, 0, 1);
-              const ctx = chart.ctx;
-              ctx.font = `600 ${chart.font}`;
-              const title = chart.fitted.text;
-              const titleW = ctx.measureText(title).width;
-              ctx.font = chart.smallFont;
-              const unitW = ctx.measureText('[rad]').width + 8;
-              return { title, used: titleW + unitW + chart.legendRoom, width: chart.plotRect.w };
-            }"""
-        )
-        assert fit["title"].endswith("…") and fit["title"].startswith("Hub angle")
-        assert fit["used"] <= fit["width"], fit
-    finally:
-        context.close()
+    page = module_page
+    ticks = page.evaluate(
+        """async () => {
+          const { niceTicks } = await import('/js/chart.js');
+          return [niceTicks(0, 10, 5), niceTicks(-0.55, 0.55, 2), niceTicks(-3.1, 2.9, 4)];
+        }"""
+    )
+    assert ticks[0] == [0, 2, 4, 6, 8, 10]
+    for (lo, hi), t in zip([(-0.55, 0.55), (-3.1, 2.9)], ticks[1:], strict=True):
+        steps = np.diff(t)
+        assert len(t) >= 2 and lo <= t[0] and t[-1] <= hi, t  # a scale, inside the range
+        assert np.allclose(steps, steps[0])
+        mantissa = steps[0] / 10 ** np.floor(np.log10(steps[0]))
+        assert any(np.isclose(mantissa, m) for m in (1, 2, 2.5, 5)), t
+    # A 560-px chart with a long title and a three-entry legend: the title is shortened,
+    # and the title, its unit and the legend fit side by side in the plot's width.
+    fit = page.evaluate(
+        """async () => {
+          const { SampleRing, StripChart } = await import('/js/chart.js');
+          const c = document.getElementById('c');
+          c.style.width = '560px';
+          const ring = new SampleRing(100);
+          ring.setFields(['t', 'a', 'b', 'c']);
+          ring.push([[0, 0.1, 0.2, 0.3], [1, 0.2, 0.3, 0.4]]);
+          const chart = new StripChart(c, {
+            title: 'Hub angle, tip angle and reference', unit: 'rad', minSpan: 0.2,
+            series: ['a', 'b', 'c'].map(k => ({ key: k, label: k, color: '#00f' })),
+          });
+          chart.draw(ring, 0, 1);
+          const ctx = chart.ctx;
+          ctx.font = `600 ${chart.font}`;
+          const title = chart.fitted.text;
+          const titleW = ctx.measureText(title).width;
+          ctx.font = chart.smallFont;
+          const unitW = ctx.measureText('[rad]').width + 8;
+          return { title, used: titleW + unitW + chart.legendRoom, width: chart.plotRect.w };
+        }"""
+    )
+    assert fit["title"].endswith("…") and fit["title"].startswith("Hub angle")
+    assert fit["used"] <= fit["width"], fit
