@@ -185,6 +185,31 @@ def test_a_viewer_watches_read_only(viewer: Console) -> None:
     assert viewer.errors == []
 
 
+def test_a_viewer_zooms_a_chart_by_dragging_and_returns_to_live(viewer: Console) -> None:
+    page = viewer.page
+    box = page.locator("#chart-angle").bounding_box()
+    assert box is not None
+    left, right = box["x"] + 64, box["x"] + box["width"] - 12  # the plot's margins
+    y = box["y"] + box["height"] / 2
+    x1, x2 = left + 0.4 * (right - left), left + 0.6 * (right - left)
+    span = viewer.js("flexlab.state.view.span")
+    # Hovering shows the values at that time; dragging selects [t1, t2] and pauses there.
+    page.mouse.move(x1, y)
+    page.mouse.down()
+    page.mouse.move(x2, y, steps=5)
+    page.mouse.up()
+    view = viewer.js("({...flexlab.state.view, frozen: null})")
+    assert view["paused"] is True
+    assert view["t1"] - view["t0"] == pytest.approx(0.2 * span, abs=0.05 * span)
+    expect(page.locator("#pause")).to_contain_text("Live")
+    expect(page.locator("#span-label")).to_contain_text(f"{view['t1'] - view['t0']:.1f} s")
+    # A double click goes back to the live 10 s window.
+    page.mouse.dblclick(x1, y)
+    viewer.wait("!flexlab.state.view.paused")
+    expect(page.locator("#span-label")).to_contain_text(f"{span:.1f} s window")
+    assert viewer.errors == []
+
+
 def test_operator_runs_a_strain_feedback_step_a_viewer_sees_it(
     operator: Console, viewer: Console, api: httpx.Client, screenshots: Path
 ) -> None:

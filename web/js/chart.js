@@ -535,6 +535,17 @@ export class StripChart extends CanvasPlot {
     ctx.closePath();
     ctx.fill();
   }
+
+  /** Time at a client x coordinate, or null outside the plot. */
+  timeAt(clientX) {
+    if (!this.lastExtent) return null;
+    const rect = this.canvas.getBoundingClientRect();
+    const r = this.plotRect;
+    const x = clientX - rect.left - r.x;
+    if (x < 0 || x > r.w) return null;
+    const { t0, t1 } = this.lastExtent;
+    return t0 + (x / r.w) * (t1 - t0);
+  }
 }
 
 /**
