@@ -5,10 +5,11 @@
 // updates/s it never rests. On a GPU that costs nothing; on a computer without one (software
 // WebGL) a frame of the 3D view takes tens of milliseconds, every chart frame waits for it,
 // and the charts fall to the 3D view's rate (about 12 frames/s on the test machine). The pacer
-// lets the 3D view draw at most `fps` frames per second and adapts `fps` to the page's frame
-// rate (the rate the charts can draw at, whatever cap ?fps= puts on them): it backs off multiplicatively while the charts are below their goal and creeps
-// back up, a frame per second at a time, while they have room to spare (AIMD, as TCP shares a
-// link). On a fast machine it stays at the display rate and changes nothing.
+// lets the 3D view draw at most `fps` frames per second and adapts `fps` once a second to the
+// page's frame rate (the rate the charts can draw at, whatever cap ?fps= puts on them): it
+// backs off multiplicatively while the page is below its goal and creeps back up while there
+// is room to spare (AIMD, as TCP shares a link). On a fast machine it stays at the display
+// rate and changes nothing.
 
 export const CHART_GOAL_FPS = 30; // the page's (so the charts') frame-rate goal (issue 6)
 export const VIEW_FPS_MIN = 5; // the 3D view never drops below this
@@ -21,6 +22,8 @@ export const VIEW_FPS_MAX = 60;
  */
 export function nextViewFps(current, pageFps) {
   if (pageFps < CHART_GOAL_FPS + 2) return Math.max(VIEW_FPS_MIN, Math.floor(current * 0.8));
+  // With much room (a GPU, after a slow start) come back quickly; near the goal, gently.
+  if (pageFps >= 50) return Math.min(VIEW_FPS_MAX, current + 5);
   if (pageFps > CHART_GOAL_FPS + 10) return Math.min(VIEW_FPS_MAX, current + 1);
   return current;
 }
@@ -53,6 +56,7 @@ export class FramePacer {
     };
     const tick = (now) => {
       scheduled = false;
+      if (!queue.length) return; // all cancelled meanwhile
       // A little slack (2 ms) so that a cap equal to the display rate drops no frame.
       if (now - last < 1000 / this.fps - 2) {
         schedule();
