@@ -19,6 +19,7 @@ Run:  .venv/bin/python bench/bench_loop.py [--seconds 60] [--write]
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import gc
 import multiprocessing as mp
@@ -26,6 +27,7 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -41,6 +43,21 @@ def _busy(stop: threading.Event) -> None:
     x = 0
     while not stop.is_set():
         x = (x * 31 + 7) % 1_000_003
+
+
+@contextlib.contextmanager
+def _busy_threads(n: int) -> Iterator[None]:
+    """``n`` CPU-bound Python threads in this process for the duration of the block."""
+    stop = threading.Event()
+    threads = [threading.Thread(target=_busy, args=(stop,), daemon=True) for _ in range(n)]
+    for t in threads:
+        t.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        for t in threads:
+            t.join()
 
 
 def _steal_ms() -> float:
@@ -98,18 +115,14 @@ def _floor(busy: bool, seconds: float) -> dict:
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe()
     proc = ctx.Process(target=_clock_gaps, args=(cpu, seconds, child), daemon=True)
-    stop = threading.Event()
-    threads = [threading.Thread(target=_busy, args=(stop,), daemon=True) for _ in range(2 * busy)]
     steal0 = _steal_ms()
     try:
         os.sched_setaffinity(0, set(all_cpus) - {cpu} or {cpu})
-        for t in threads:
-            t.start()
-        proc.start()
-        gaps = parent.recv()
-        proc.join()
+        with _busy_threads(2 * busy):
+            proc.start()
+            gaps = parent.recv()
+            proc.join()
     finally:
-        stop.set()
         os.sched_setaffinity(0, set(all_cpus))
     period = 1e-3
     return {
@@ -122,8 +135,6 @@ def _floor(busy: bool, seconds: float) -> dict:
 
 def _measure(kind: str, spin_s: float, busy: bool, seconds: float) -> dict:
     all_cpus = os.sched_getaffinity(0)
-    stop = threading.Event()
-    threads = [threading.Thread(target=_busy, args=(stop,), daemon=True) for _ in range(2 * busy)]
     if kind == "thread":
         loop = ControlLoop(SimRig(clock="realtime"), spin_s=spin_s)
         loop.start()
@@ -136,18 +147,16 @@ def _measure(kind: str, spin_s: float, busy: bool, seconds: float) -> dict:
     try:
         loop.set_controller("strain_feedback", {"kp": 3.0, "kv": 1.2, "g": 1.0})
         loop.set_reference({"kind": "sine", "amplitude": 0.3, "frequency_hz": 0.5})
-        for t in threads:
-            t.start()
-        loop.run()
-        before = loop.status()["timing"]
-        # Run-queue wait: the time this guest's scheduler kept the loop thread from running.
-        task = _loop_thread(loop)
-        steal0, wait0 = _steal_ms(), _schedstat(task)[1]
-        time.sleep(seconds)  # the benchmark's measuring window, not a synchronisation
-        steal, wait = _steal_ms() - steal0, (_schedstat(task)[1] - wait0) / 1e6
-        after = loop.status()
+        with _busy_threads(2 * busy):
+            loop.run()
+            before = loop.status()["timing"]
+            # Run-queue wait: the time this guest's scheduler kept the loop thread from running.
+            task = _loop_thread(loop)
+            steal0, wait0 = _steal_ms(), _schedstat(task)[1]
+            time.sleep(seconds)  # the benchmark's measuring window, not a synchronisation
+            steal, wait = _steal_ms() - steal0, (_schedstat(task)[1] - wait0) / 1e6
+            after = loop.status()
     finally:
-        stop.set()
         loop.shutdown()
         os.sched_setaffinity(0, all_cpus)
     t = after["timing"]
