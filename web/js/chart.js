@@ -435,7 +435,8 @@ export class StripChart extends CanvasPlot {
     const ys = r.h / (y1 - y0);
     const yb = r.y + r.h;
     const width = s.width ?? 2;
-    if (i1 - i0 > r.w * 1.5 && !s.dash) {
+    const dense = i1 - i0 > r.w * 1.5; // more samples than pixel columns
+    if (dense && !s.dash) {
       this.fillEnvelope(tcol, col, k, cap, st, i0, i1, t0, xs, ys, y0, yb, width, s.color);
       return;
     }
@@ -443,7 +444,7 @@ export class StripChart extends CanvasPlot {
     ctx.setLineDash(s.dash || []);
     ctx.lineJoin = "round";
     ctx.beginPath();
-    if (i1 - i0 <= r.w * 1.5) {
+    if (!dense) {
       ctx.lineWidth = width;
       for (let i = i0; i < i1; i++) {
         const j = (st + i) % cap;

@@ -4,6 +4,7 @@ import { Api, ApiError } from "./api.js";
 import { LinePlot, SampleRing, StripChart } from "./chart.js";
 import { plainText, resolveRef, SchemaForm, schemaFields } from "./forms.js";
 import { FramePacer, VIEW_FPS_MAX } from "./pacer.js";
+import { RateWindow } from "./rate.js";
 import { LiveStream } from "./stream.js";
 
 const MODES = ["IDLE", "RUNNING", "FAULT", "ESTOP"];
@@ -623,16 +624,14 @@ function attachChartInteraction(chart) {
 
 // ?fps=N caps the chart frame rate (a weak laptop, or a machine that also runs the rig).
 const MAX_FPS = Math.max(1, Number(new URLSearchParams(location.search).get("fps")) || 1000);
-let fpsWindow = [];
+const chartRate = new RateWindow();
+const pageRate = new RateWindow();
 let lastDraw = -Infinity;
 const drawTimes = []; // [ms] the charts' own drawing time, last 240 frames
-const pageWindow = [];
 function drawLoop(now) {
   requestAnimationFrame(drawLoop);
   // The page's own frame rate, whatever ?fps= lets the charts draw: what the pacer watches.
-  pageWindow.push(now);
-  while (pageWindow.length && pageWindow[0] < now - 1000) pageWindow.shift();
-  stats.pageFps = pageWindow.length;
+  stats.pageFps = pageRate.tick(now);
   if (now - lastDraw < 1000 / MAX_FPS - 2) return;
   lastDraw = now;
   const [src, t0, t1] = currentWindow();
@@ -642,9 +641,7 @@ function drawLoop(now) {
   drawTimes.push(stats.lastDrawMs);
   if (drawTimes.length > 240) drawTimes.shift();
   stats.chartFrames += 1;
-  fpsWindow.push(now);
-  while (fpsWindow.length && fpsWindow[0] < now - 1000) fpsWindow.shift();
-  stats.chartFps = fpsWindow.length;
+  stats.chartFps = chartRate.tick(now);
   updateReadouts();
 }
 

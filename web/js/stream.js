@@ -1,6 +1,8 @@
 // The live sample stream (WS /api/stream): frames {seq, first_sample, fields, samples}.
 // Reconnects with back-off; counts frames, samples and gaps (a jump in seq is a lost frame).
 
+import { RateWindow } from "./rate.js";
+
 export class LiveStream {
   constructor(url, { onFrame, onStatus } = {}) {
     this.url = url;
@@ -8,7 +10,7 @@ export class LiveStream {
     this.onStatus = onStatus || (() => {});
     this.ws = null;
     this.stats = { frames: 0, samples: 0, lostFrames: 0, connected: false, fps: 0, lastSeq: null };
-    this._frameTimes = [];
+    this._frameRate = new RateWindow();
     this._retry = 250;
     this._closed = false;
   }
@@ -52,10 +54,7 @@ export class LiveStream {
       this.stats.lastSeq = frame.seq;
       this.stats.frames += 1;
       this.stats.samples += frame.samples.length;
-      const now = performance.now();
-      this._frameTimes.push(now);
-      while (this._frameTimes.length && this._frameTimes[0] < now - 1000) this._frameTimes.shift();
-      this.stats.fps = this._frameTimes.length;
+      this.stats.fps = this._frameRate.tick(performance.now());
       this.onFrame(frame);
     };
     ws.onclose = () => {
