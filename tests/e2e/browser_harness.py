@@ -17,8 +17,12 @@ import os
 import shutil
 from pathlib import Path
 
-from tests.server.server_harness import LiveServer
-from tests.server.server_harness import start_server as _start_live_server
+# The server tests' harness: a real uvicorn in a subprocess on a loopback socket it was
+# handed, healthy when start_server returns.
+from tests.server.server_harness import LiveServer, start_server
+
+__all__ = ["ARTIFACTS", "CHROMIUM", "CHROMIUM_ARGS", "E2E_CHART_FPS", "Server", "start_server",
+           "stop_server", "niced_chromium", "save_readme_shot"]  # fmt: skip
 
 ROOT = Path(__file__).resolve().parents[2]
 ARTIFACTS = ROOT / "artifacts" / "screenshots"
@@ -41,12 +45,6 @@ E2E_CHART_FPS = 30
 
 
 Server = LiveServer
-
-
-def start_server(data_dir: Path, **settings: str) -> LiveServer:
-    """The server tests' harness (``tests/server/server_harness.py``): a real uvicorn in a
-    subprocess on a loopback socket it was handed, healthy when this returns."""
-    return _start_live_server(data_dir, **settings)
 
 
 def stop_server(server: LiveServer) -> int:
