@@ -12,11 +12,20 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
+from typing import Any, Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["DeviceStatus", "Reading", "Measurement", "RefSample", "SampleLayout"]
+__all__ = [
+    "DeviceStatus",
+    "Reading",
+    "Measurement",
+    "RefSample",
+    "Signal",
+    "SampleSchema",
+    "SampleLayout",
+]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -83,45 +92,115 @@ class RefSample:
     accel: float = 0.0
 
 
-class SampleLayout:
-    """Column layout of one logged/streamed sample, as a flat float64 row.
+SignalKind = Literal["time", "true", "measured", "estimate", "command", "status", "timing"]
+SIGNAL_KINDS: tuple[str, ...] = get_args(SignalKind)
 
-    Used by the ring buffer, the recorder (CSV header) and the stream. ``strain_{j}`` are per
-    gauge (dimensionless), ``q_{i}`` the modal estimate [m].
+
+@dataclass(frozen=True)
+class Signal:
+    """One named column of the sample stream: its unit (SI, "1" for dimensionless) and kind.
+
+    kind: "time"; "true" (the simulator's hidden state, never seen by a controller);
+    "measured" (from a sensor); "estimate" (built from measurements); "command" (reference and
+    torques); "status" (supervisor mode); "timing" (loop timing).
     """
 
-    BASE = (
-        "t",  # [s]
-        "hub_angle",  # [rad]
-        "hub_rate",  # [rad/s]
-        "tip_deflection",  # [m]
-        "tip_angle",  # [rad]
-        "root_moment",  # [N m]
-    )
-    TAIL = (
-        "torque",  # [N m] applied (after the supervisor)
-        "torque_requested",  # [N m] what the controller asked for
-        "reference",  # [rad]
-        "reference_rate",  # [rad/s]
-        "mode",  # supervisor mode code (see safety.Mode)
-        "exec_time",  # [s] compute time of the cycle
-        "period_error",  # [s] start time minus its deadline
-    )
+    name: str
+    unit: str
+    kind: SignalKind
+    description: str
+
+    def __post_init__(self) -> None:
+        if self.kind not in SIGNAL_KINDS:
+            raise ValueError(f"kind must be one of {SIGNAL_KINDS}, got {self.kind!r}")
+
+    def to_json(self) -> dict[str, str]:
+        return {
+            "name": self.name,
+            "unit": self.unit,
+            "kind": self.kind,
+            "description": self.description,
+        }
+
+
+_HEAD = (
+    Signal("t", "s", "time", "loop time at the cycle's deadline"),
+    Signal("hub_angle", "rad", "measured", "hub angle θ from the encoder"),
+    Signal("hub_rate", "rad/s", "estimate", "hub rate θ̇ estimate"),
+    Signal("tip_deflection", "m", "estimate", "tip deflection ŵ(L) from the gauges"),
+    Signal("tip_angle", "rad", "estimate", "tip angle θ + ŵ(L)/(R+L)"),
+    Signal("root_moment", "N m", "estimate", "root bending moment M̂₀ from the gauges"),
+)
+_TAIL = (
+    Signal("torque", "N m", "command", "torque applied (after the supervisor)"),
+    Signal("torque_requested", "N m", "command", "torque the controller asked for"),
+    Signal("reference", "rad", "command", "reference hub angle"),
+    Signal("reference_rate", "rad/s", "command", "reference hub rate"),
+    Signal("mode", "1", "status", "supervisor mode code (0 IDLE, 1 RUNNING, 2 FAULT, 3 ESTOP)"),
+    Signal("exec_time", "s", "timing", "compute time of the cycle, read to publish"),
+    Signal("period_error", "s", "timing", "cycle start minus its deadline"),
+)
+
+
+class SampleSchema:
+    """The columns of one logged/streamed sample, a flat float64 row, each a ``Signal``.
+
+    The one definition used by the loop (it writes through ``index``), the ring buffer, the
+    recorder (CSV header and units), the stream and the console (``to_json()``, served at
+    ``GET /api/schema``). ``strain_{j}`` per gauge (dimensionless, unit "1"; the console shows
+    µε), ``q_{i}`` the modal estimate [m].
+    """
 
     def __init__(self, n_gauges: int = 3, n_modal: int = 3) -> None:
-        self.n_gauges = n_gauges
-        self.n_modal = n_modal
-        self.names: tuple[str, ...] = (
-            self.BASE
-            + tuple(f"strain_{j}" for j in range(n_gauges))
-            + tuple(f"q_{i}" for i in range(n_modal))
-            + self.TAIL
+        if n_gauges < 0 or n_modal < 0:
+            raise ValueError("n_gauges and n_modal must be >= 0")
+        self.n_gauges = int(n_gauges)
+        self.n_modal = int(n_modal)
+        strains = tuple(
+            Signal(f"strain_{j}", "1", "measured", f"surface strain at gauge {j}")
+            for j in range(self.n_gauges)
         )
-        self.index = {name: k for k, name in enumerate(self.names)}
+        modes = tuple(
+            Signal(f"q_{i}", "m", "estimate", f"modal coordinate {i} estimate")
+            for i in range(self.n_modal)
+        )
+        self.columns: tuple[Signal, ...] = _HEAD + strains + modes + _TAIL
+        self.names: tuple[str, ...] = tuple(c.name for c in self.columns)
+        self.index: dict[str, int] = {name: k for k, name in enumerate(self.names)}
         self.width = len(self.names)
-        self.strain_slice = slice(len(self.BASE), len(self.BASE) + n_gauges)
-        self.modal_slice = slice(self.strain_slice.stop, self.strain_slice.stop + n_modal)
+        self.strain_slice = slice(len(_HEAD), len(_HEAD) + self.n_gauges)
+        self.modal_slice = slice(self.strain_slice.stop, self.strain_slice.stop + self.n_modal)
+        self._by_name = {c.name: c for c in self.columns}
+
+    def signal(self, name: str) -> Signal:
+        return self._by_name[name]
+
+    def unit(self, name: str) -> str:
+        return self._by_name[name].unit
 
     def row_to_dict(self, row: npt.ArrayLike) -> dict[str, float]:
         r = np.asarray(row, dtype=float)
         return {name: float(r[k]) for k, name in enumerate(self.names)}
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "columns": [c.to_json() for c in self.columns],
+            "width": self.width,
+            "n_gauges": self.n_gauges,
+            "n_modal": self.n_modal,
+            "modes": list(self.names[self.modal_slice]),
+            "strains": list(self.names[self.strain_slice]),
+        }
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, SampleSchema) and self.columns == other.columns
+
+    def __hash__(self) -> int:
+        return hash(self.columns)
+
+    def __repr__(self) -> str:
+        return f"SampleSchema(n_gauges={self.n_gauges}, n_modal={self.n_modal})"
+
+
+#: Old name, kept until every user moved to ``SampleSchema``.
+SampleLayout = SampleSchema

@@ -168,3 +168,23 @@ def test_configure_recovers_from_error(rig: RigUnderTest) -> None:
         b.write(0.4)
     b.configure()
     assert b.state is BackendState.INACTIVE and b.last_error == ""
+
+
+def test_contract_lives_in_controlcore_and_hw_reexports_it() -> None:
+    import controlcore.backend as cb
+    import hw.base as hb
+
+    for name in cb.__all__:
+        assert getattr(hb, name) is getattr(cb, name)
+    assert SimRig(clock="virtual").configure().transport_delay_s >= 0.0
+    with pytest.raises(ValueError, match="transport_delay_s"):
+        cb.Capabilities(
+            name="x",
+            n_gauges=0,
+            gauge_positions_m=(),
+            encoder_counts_per_rev=4096,
+            torque_limit_nm=5.0,
+            rates_hz=(1000.0,),
+            realtime=False,
+            transport_delay_s=-1e-3,
+        )
