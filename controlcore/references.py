@@ -33,23 +33,20 @@ from __future__ import annotations
 import abc
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, model_validator
 
+from .model import FlexLinkModel
+from .shaping import Shaper, ShaperKind, shaper_from_model
 from .signals import RefSample
-
-if TYPE_CHECKING:
-    from .model import FlexLinkModel
-    from .shaping import Shaper
 
 __all__ = [
     "MAX_AMPLITUDE_RAD",
     "DEFAULT_LOOP_RATE_HZ",
     "Reference",
-    "Constant",
     "Step",
     "Ramp",
     "Trapezoid",
@@ -68,6 +65,8 @@ __all__ = [
     "ChirpSpec",
     "MinimumJerkSpec",
     "SampledSpec",
+    "REFERENCE_KINDS",
+    "parse_reference_spec",
     "make_reference",
     "reference_schema",
 ]
@@ -168,18 +167,6 @@ class Reference(abc.ABC):
     def __repr__(self) -> str:
         fields = ", ".join(f"{k}={v!r}" for k, v in vars(self).items() if not k.startswith("_"))
         return f"{type(self).__name__}({fields})"
-
-
-class Constant(Reference):
-    """A constant set-point ``offset`` [rad] (the float reference of ``simulate``)."""
-
-    kind = "constant"
-
-    def __init__(self, value: float = 0.0) -> None:
-        super().__init__(offset=value, start=0.0)
-
-    def _shape(self, tau: float) -> tuple[float, float, float]:
-        return 0.0, 0.0, 0.0
 
 
 class Step(Reference):
@@ -533,7 +520,6 @@ _Offset = Annotated[float, Field(ge=-MAX_AMPLITUDE_RAD, le=MAX_AMPLITUDE_RAD, de
 _Start = Annotated[float, Field(ge=0.0, le=_MAX_DURATION_S, description="start time [s]")]
 _Duration = Annotated[float, Field(gt=0.0, le=_MAX_DURATION_S, description="[s]")]
 _Frequency = Annotated[float, Field(gt=0.0, description="[Hz], below half the loop rate")]
-ShaperKind = Literal["none", "zv", "zvd"]
 
 
 class _SpecBase(BaseModel):
@@ -551,12 +537,36 @@ class _SpecBase(BaseModel):
         None, ge=0.0, lt=1.0, description="shaper design damping ratio [-] (None: from the model)"
     )
 
+    def build(
+        self, model: FlexLinkModel | None = None, *, loop_rate_hz: float = DEFAULT_LOOP_RATE_HZ
+    ) -> Reference:
+        """The reference this spec describes, through its shaper when it names one.
+
+        ``model`` is only needed for a shaper without an explicit frequency and damping
+        (default: the paper rig, 3 modes). Raises ``ValueError`` for values the reference
+        classes refuse (e.g. a frequency above half ``loop_rate_hz``).
+        """
+        ref = self._make({"offset": self.offset, "start": self.start}, loop_rate_hz)
+        if self.shaper == "none":
+            return ref
+        hz = self.shaper_frequency_hz
+        omega = None if hz is None else 2.0 * math.pi * hz
+        return Shaped(
+            ref, shaper_from_model(model, self.shaper, omega=omega, zeta=self.shaper_damping)
+        )
+
+    def _make(self, common: dict[str, float], loop_rate_hz: float) -> Reference:
+        raise NotImplementedError
+
 
 class StepSpec(_SpecBase):
     """A step of ``amplitude`` [rad] at ``start``."""
 
     kind: Literal["step"] = "step"
     amplitude: _Amplitude
+
+    def _make(self, common: dict[str, float], loop_rate_hz: float) -> Reference:
+        return Step(self.amplitude, **common)
 
 
 class RampSpec(_SpecBase):
@@ -566,6 +576,9 @@ class RampSpec(_SpecBase):
     amplitude: _Amplitude
     duration: _Duration = 1.0
 
+    def _make(self, common: dict[str, float], loop_rate_hz: float) -> Reference:
+        return Ramp(self.amplitude, self.duration, **common)
+
 
 class TrapezoidSpec(_SpecBase):
     """A velocity- and acceleration-limited move of ``amplitude`` [rad]."""
@@ -574,6 +587,9 @@ class TrapezoidSpec(_SpecBase):
     amplitude: _Amplitude
     max_velocity: float = Field(2.0, gt=0.0, le=1e4, description="[rad/s]")
     max_acceleration: float = Field(10.0, gt=0.0, le=1e7, description="[rad/s^2]")
+
+    def _make(self, common: dict[str, float], loop_rate_hz: float) -> Reference:
+        return Trapezoid(self.amplitude, self.max_velocity, self.max_acceleration, **common)
 
 
 class SineSpec(_SpecBase):
@@ -585,6 +601,16 @@ class SineSpec(_SpecBase):
     phase: float = Field(0.0, ge=-2 * math.pi, le=2 * math.pi, description="[rad]")
     duration: _Duration | None = None
 
+    def _make(self, common: dict[str, float], loop_rate_hz: float) -> Reference:
+        return Sine(
+            self.amplitude,
+            self.frequency_hz,
+            phase=self.phase,
+            duration=self.duration,
+            loop_rate_hz=loop_rate_hz,
+            **common,
+        )
+
 
 class SquareSpec(_SpecBase):
     """offset ± amplitude at ``frequency_hz``."""
@@ -593,6 +619,15 @@ class SquareSpec(_SpecBase):
     amplitude: _Amplitude
     frequency_hz: _Frequency
     duration: _Duration | None = None
+
+    def _make(self, common: dict[str, float], loop_rate_hz: float) -> Reference:
+        return Square(
+            self.amplitude,
+            self.frequency_hz,
+            duration=self.duration,
+            loop_rate_hz=loop_rate_hz,
+            **common,
+        )
 
 
 class ChirpSpec(_SpecBase):
@@ -604,6 +639,16 @@ class ChirpSpec(_SpecBase):
     f1_hz: _Frequency = 10.0
     duration: _Duration = 20.0
 
+    def _make(self, common: dict[str, float], loop_rate_hz: float) -> Reference:
+        return Chirp(
+            self.amplitude,
+            self.f0_hz,
+            self.f1_hz,
+            self.duration,
+            loop_rate_hz=loop_rate_hz,
+            **common,
+        )
+
 
 class MinimumJerkSpec(_SpecBase):
     """Minimum-jerk rest-to-rest move of ``amplitude`` over ``duration``."""
@@ -611,6 +656,9 @@ class MinimumJerkSpec(_SpecBase):
     kind: Literal["minimum_jerk"] = "minimum_jerk"
     amplitude: _Amplitude
     duration: _Duration = 1.0
+
+    def _make(self, common: dict[str, float], loop_rate_hz: float) -> Reference:
+        return MinimumJerk(self.amplitude, self.duration, **common)
 
 
 class SampledSpec(_SpecBase):
@@ -627,6 +675,24 @@ class SampledSpec(_SpecBase):
             raise ValueError("times and values must have the same length")
         return self
 
+    def _make(self, common: dict[str, float], loop_rate_hz: float) -> Reference:
+        return Sampled(self.times, self.values, method=self.method, **common)
+
+
+_SPEC_CLASSES = (
+    StepSpec,
+    RampSpec,
+    TrapezoidSpec,
+    SineSpec,
+    SquareSpec,
+    ChirpSpec,
+    MinimumJerkSpec,
+    SampledSpec,
+)
+#: Every reference kind a spec may name, in one place (read off the spec classes).
+REFERENCE_KINDS: tuple[str, ...] = tuple(
+    get_args(c.model_fields["kind"].annotation)[0] for c in _SPEC_CLASSES
+)
 
 ReferenceSpec = Annotated[
     StepSpec
@@ -639,12 +705,20 @@ ReferenceSpec = Annotated[
     | SampledSpec,
     Field(discriminator="kind"),
 ]
+"""A reference spec: a pydantic discriminated union on ``kind``; ``.build()`` makes it."""
 _SPEC_ADAPTER: TypeAdapter[Any] = TypeAdapter(ReferenceSpec)
 
 
 def reference_schema() -> dict[str, Any]:
     """JSON schema of :data:`ReferenceSpec` (for the API and the web form)."""
     return _SPEC_ADAPTER.json_schema()
+
+
+def parse_reference_spec(spec: dict[str, Any] | BaseModel) -> _SpecBase:
+    """A validated spec model from a dict (or another spec model). Raises ValidationError."""
+    if isinstance(spec, _SpecBase):
+        return spec
+    return _SPEC_ADAPTER.validate_python(spec if isinstance(spec, dict) else spec.model_dump())
 
 
 def make_reference(
@@ -655,44 +729,8 @@ def make_reference(
 ) -> Reference:
     """Build a reference from a spec (a :data:`ReferenceSpec` model or a plain dict).
 
-    ``model`` is only needed for a ``shaper`` other than ``"none"`` (default: the paper rig,
-    3 modes). Raises ``pydantic.ValidationError`` for a malformed spec and ``ValueError`` for
-    values the reference classes refuse (e.g. a frequency above half ``loop_rate_hz``).
+    Same as ``parse_reference_spec(spec).build(model, loop_rate_hz=...)``. Raises
+    ``pydantic.ValidationError`` for a malformed spec and ``ValueError`` for values the
+    reference classes refuse (e.g. a frequency above half ``loop_rate_hz``).
     """
-    s = _SPEC_ADAPTER.validate_python(spec if isinstance(spec, dict) else spec.model_dump())
-    common: dict[str, Any] = {"offset": s.offset, "start": s.start}
-    ref: Reference
-    if isinstance(s, StepSpec):
-        ref = Step(s.amplitude, **common)
-    elif isinstance(s, RampSpec):
-        ref = Ramp(s.amplitude, s.duration, **common)
-    elif isinstance(s, TrapezoidSpec):
-        ref = Trapezoid(s.amplitude, s.max_velocity, s.max_acceleration, **common)
-    elif isinstance(s, SineSpec):
-        ref = Sine(
-            s.amplitude,
-            s.frequency_hz,
-            phase=s.phase,
-            duration=s.duration,
-            loop_rate_hz=loop_rate_hz,
-            **common,
-        )
-    elif isinstance(s, SquareSpec):
-        ref = Square(
-            s.amplitude, s.frequency_hz, duration=s.duration, loop_rate_hz=loop_rate_hz, **common
-        )
-    elif isinstance(s, ChirpSpec):
-        ref = Chirp(s.amplitude, s.f0_hz, s.f1_hz, s.duration, loop_rate_hz=loop_rate_hz, **common)
-    elif isinstance(s, MinimumJerkSpec):
-        ref = MinimumJerk(s.amplitude, s.duration, **common)
-    elif isinstance(s, SampledSpec):
-        ref = Sampled(s.times, s.values, method=s.method, **common)
-    else:  # pragma: no cover - the union is exhaustive
-        raise ValueError(f"unknown reference kind {getattr(s, 'kind', None)!r}")
-    if s.shaper != "none":
-        from .shaping import shaper_from_model
-
-        omega = None if s.shaper_frequency_hz is None else 2.0 * math.pi * s.shaper_frequency_hz
-        shaper = shaper_from_model(model, s.shaper, omega=omega, zeta=s.shaper_damping)
-        ref = Shaped(ref, shaper)
-    return ref
+    return parse_reference_spec(spec).build(model, loop_rate_hz=loop_rate_hz)

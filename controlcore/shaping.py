@@ -23,18 +23,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
 
-if TYPE_CHECKING:
-    from .model import FlexLinkModel
-    from .references import Reference, Shaped
+from .model import FlexLinkModel
 
 __all__ = [
     "Shaper",
     "ShaperKind",
+    "SHAPER_KINDS",
     "zv_shaper",
     "zvd_shaper",
     "design_shaper",
@@ -43,7 +42,9 @@ __all__ = [
 ]
 
 FloatArray = npt.NDArray[np.float64]
-ShaperKind = Literal["zv", "zvd"]
+#: Shaper kinds a reference spec may name ("none": no shaper). The one list of them.
+ShaperKind = Literal["none", "zv", "zvd"]
+SHAPER_KINDS: tuple[str, ...] = get_args(ShaperKind)
 
 
 @dataclass(frozen=True)
@@ -79,12 +80,6 @@ class Shaper:
         s = np.sum(a * np.exp(z * omega * t) * np.exp(1j * wd * t))
         return float(math.exp(-z * omega * t[-1]) * abs(s))
 
-    def apply(self, reference: Reference) -> Shaped:
-        """The reference through this shaper (a new :class:`~controlcore.references.Shaped`)."""
-        from .references import Shaped
-
-        return Shaped(reference, self)
-
 
 def _check(omega: float, zeta: float) -> tuple[float, float]:
     if not (math.isfinite(omega) and omega > 0):
@@ -114,7 +109,7 @@ def zvd_shaper(omega: float, zeta: float = 0.0) -> Shaper:
 
 
 def design_shaper(kind: ShaperKind, omega: float, zeta: float = 0.0) -> Shaper:
-    """A ZV or ZVD shaper by name."""
+    """A ZV or ZVD shaper by name ("none" has no impulse train and is refused here)."""
     if kind == "zv":
         return zv_shaper(omega, zeta)
     if kind == "zvd":
@@ -178,8 +173,6 @@ def shaper_from_model(
     """
     if omega is None or zeta is None:
         if model is None:
-            from .model import FlexLinkModel
-
             model = FlexLinkModel()
         w0, z0 = first_system_mode(model, hub_stiffness=hub_stiffness, hub_damping=hub_damping)
         omega = w0 if omega is None else omega

@@ -204,3 +204,40 @@ def test_the_shaper_design_point_can_be_given_in_the_spec() -> None:
     # Undamped ZV: two equal impulses half a period (0.25 s at 2 Hz) apart.
     assert ref.shaper.times == pytest.approx((0.0, 0.25))
     assert ref.shaper.amplitudes == pytest.approx((0.5, 0.5))
+
+
+def test_shaping_does_not_import_references() -> None:
+    # The old references <-> shaping circle was hidden by function-level imports; shaping is
+    # now the lower module. Every import statement in it, at any depth, is checked.
+    import ast
+    from pathlib import Path
+
+    import controlcore.shaping
+
+    tree = ast.parse(Path(controlcore.shaping.__file__).read_text())
+    imported = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            imported.add((node.module or "").lstrip("."))
+        elif isinstance(node, ast.Import):
+            imported.update(a.name for a in node.names)
+    assert not {m for m in imported if m.endswith("references")}, imported
+    assert "model" in imported  # sanity: the walk does see its relative imports
+
+
+def test_reference_kinds_are_the_spec_union() -> None:
+    from controlcore.references import REFERENCE_KINDS, reference_schema
+
+    tags = set(reference_schema()["discriminator"]["mapping"])
+    assert tags == set(REFERENCE_KINDS)
+    assert "constant" not in REFERENCE_KINDS
+
+
+def test_spec_build_equals_make_reference() -> None:
+    from controlcore.references import SineSpec, make_reference
+
+    spec = SineSpec(amplitude=0.3, frequency_hz=0.5, offset=0.1, start=1.0, shaper="zv")
+    a, b = spec.build(), make_reference(spec.model_dump())
+    for t in (0.5, 1.3, 2.7):
+        assert a.evaluate(t) == b.evaluate(t)
+    assert a.evaluate(0.5).value == pytest.approx(0.1)  # before start: the offset
