@@ -15,17 +15,22 @@ from fastapi.testclient import TestClient
 
 from controlcore.model import FlexLinkModel
 from controlcore.params import FlexLinkParams
+from controlcore.signals import SampleLayout
 from server.viz import (
     BEAM_HEIGHT,
     N_STATIONS,
     TRAIL_SECONDS,
     BeamScene,
+    SceneColumns,
+    attach_scene,
     beam_faces,
     beam_vertices,
-    find_scene,
+    relay_limit_of,
     router,
+    scene_of,
     strain_colors,
 )
+from server.viz.controls import EXAGGERATION, STRAIN_RANGE_UE, ViewerPrefs
 
 P = FlexLinkParams.paper()
 
@@ -135,8 +140,10 @@ def test_exaggeration_scales_the_drawn_deflection_only(
     assert tip_1[1] == pytest.approx(w_tip, rel=1e-12)
     assert tip_10[1] == pytest.approx(10 * w_tip, rel=1e-12)
     assert tip_10[0] == pytest.approx(P.beam_length)  # the arm's reach is not exaggerated
-    with pytest.raises(ValueError, match="exaggeration"):
-        scene.exaggeration = 0.0
+    for bad in (0.0, -1.0, math.nan, math.inf, 1e9):
+        with pytest.raises(ValueError, match="exaggeration"):
+            scene.exaggeration = bad
+    assert scene.exaggeration == 1.0
 
 
 def test_gauges_sit_on_the_beam_and_take_their_strain_colour(scene: BeamScene) -> None:
@@ -245,22 +252,21 @@ def test_close_stops_viser_and_is_idempotent(model3: FlexLinkModel) -> None:
 def relay_client(scene: BeamScene) -> Iterator[TestClient]:
     app = FastAPI()
     app.include_router(router)
-    app.state.viz = scene
+    attach_scene(app, scene)
     with TestClient(app) as client:
         yield client
 
 
-def test_find_scene_looks_in_app_state_and_one_level_deeper(scene: BeamScene) -> None:
-    class Lab:
-        def __init__(self) -> None:
-            self.scene = scene
-
-    class State:
-        def __init__(self, **kw: object) -> None:
-            self._state = kw
-
-    assert find_scene(State(lab=Lab())) is scene
-    assert find_scene(State(other=1)) is None
+def test_scene_of_reads_the_scene_attach_scene_gave_the_app(scene: BeamScene) -> None:
+    app = FastAPI()
+    assert scene_of(app) is None
+    attach_scene(app, scene, max_relay_clients=7)
+    assert scene_of(app) is scene
+    assert relay_limit_of(app).max_clients == 7
+    attach_scene(app, None)
+    assert scene_of(app) is None
+    with pytest.raises(ValueError, match="max_relay_clients"):
+        attach_scene(app, scene, max_relay_clients=-1)
 
 
 def test_viser_client_is_served_through_the_console_port(relay_client: TestClient) -> None:

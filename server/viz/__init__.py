@@ -1,0 +1,57 @@
+"""The live 3D view of the rig (viser), in rooms with one job each.
+
+- ``geometry``: the beam's shape from modal coordinates, mesh vertices, gauge colours, the tip
+  trail (pure numpy).
+- ``columns``: where the scene's inputs sit in a ring row, from the sample schema.
+- ``controls``: each viewer's own settings and the server-side check of every GUI value.
+- ``scene``: ``BeamScene``, the viser server, its nodes, per-viewer GUI and the render thread.
+- ``relay``: the FastAPI routes (``/api/viz``, ``/viser``) and the websocket relay with its cap.
+"""
+
+from __future__ import annotations
+
+from .columns import SceneColumns, SceneInput
+from .controls import ViewerPrefs
+from .geometry import (
+    BEAM_HEIGHT,
+    DEFAULT_STRAIN_SCALE,
+    N_STATIONS,
+    TRAIL_SECONDS,
+    BeamGeometry,
+    beam_faces,
+    beam_vertices,
+    strain_colors,
+)
+from .relay import (
+    DEFAULT_MAX_RELAY_CLIENTS,
+    RelayLimit,
+    attach_scene,
+    model_summary,
+    relay_limit_of,
+    router,
+    scene_of,
+)
+from .scene import BeamScene, SceneSnapshot
+
+__all__ = [
+    "BEAM_HEIGHT",
+    "DEFAULT_MAX_RELAY_CLIENTS",
+    "DEFAULT_STRAIN_SCALE",
+    "N_STATIONS",
+    "TRAIL_SECONDS",
+    "BeamGeometry",
+    "BeamScene",
+    "RelayLimit",
+    "SceneColumns",
+    "SceneInput",
+    "SceneSnapshot",
+    "ViewerPrefs",
+    "attach_scene",
+    "beam_faces",
+    "beam_vertices",
+    "model_summary",
+    "relay_limit_of",
+    "router",
+    "scene_of",
+    "strain_colors",
+]

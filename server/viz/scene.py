@@ -1,0 +1,641 @@
+"""The viser scene of the hub and the flexible beam, fed with live samples.
+
+``BeamScene`` owns a ``viser.ViserServer`` on its own port (viser runs its own thread and asyncio
+loop). It draws the motor and hub, the beam (``geometry.BeamGeometry``), a translucent ghost at
+the reference angle, a fading trail of the tip, the strain gauges coloured by their strain and
+an angle ring on the ground.
+
+Samples come in through ``show_row(row, columns)`` (a ring row and the schema's precomputed
+``SceneColumns``) or ``update(mapping)``, from any thread. Both only store the sample and wake
+the render thread, so the caller never waits on viser; the render thread draws at most
+``max_fps`` frames per second, each grouped with ``atomic()`` and sent with ``flush()`` (viser
+would otherwise hold it up to 17 ms), and sends nothing while the beam is still.
+
+Every viewer has its own controls (viser's client-scoped GUI): exaggeration, gauge range, ghost,
+trail and camera presets. A viewer at the default settings sees the shared nodes, encoded once
+per frame into viser's broadcast buffer; a viewer who changed the exaggeration or the gauge range
+gets client-scoped copies of the beam, gauges and trail that shadow the shared ones for that
+viewer only. Values from a client are clamped and finite-checked (``controls``) before use.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import viser
+
+from controlcore.model import FlexLinkModel
+
+from .columns import SceneColumns, SceneInput
+from .controls import EXAGGERATION, STRAIN_RANGE_UE, ControlSpec, ViewerPrefs
+from .geometry import BEAM_HEIGHT, BeamGeometry, BeamPose, TipTrail, quat_z
+
+__all__ = ["BeamScene", "SceneSnapshot"]
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Changes below these are not sent to the clients (not visible at any sensible zoom).
+_STILL_M = 1e-5
+_STILL_RAD = 1e-5
+#: Server-side exaggeration (set by code, not by viewers) is allowed up to this [-].
+_MAX_SHARED_EXAGGERATION = 1000.0
+
+_BEAM_COLOR = (40, 100, 215)
+_GHOST_COLOR = (255, 140, 0)
+
+
+@dataclass(frozen=True)
+class SceneSnapshot:
+    """What the shared scene shows now (world coordinates, metres, radians)."""
+
+    frame: int  # frames rendered since start
+    t: float  # [s] time of the sample drawn
+    hub_angle: float  # [rad]
+    reference: float  # [rad]
+    exaggeration: float  # [-] of the shared beam
+    tip: tuple[float, float, float]  # [m] tip centre as drawn
+    beam_vertices: FloatArray  # (4·N_STATIONS, 3) as sent to the clients
+    gauge_points: FloatArray  # (n_gauges, 3)
+    gauge_colors: npt.NDArray[np.uint8]  # (n_gauges, 3)
+    trail_points: int  # tip positions in the trail
+    fps: float  # frames per second over the last second
+    frames_sent: int  # frames that changed something visibly and went to the clients
+    updates: int  # samples received
+    clients: int  # connected viser clients
+    own_views: int  # clients drawing their own beam (changed exaggeration or gauge range)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "frame": self.frame,
+            "t": self.t,
+            "hub_angle": self.hub_angle,
+            "reference": self.reference,
+            "exaggeration": self.exaggeration,
+            "tip": list(self.tip),
+            "gauge_points": self.gauge_points.tolist(),
+            "gauge_colors": self.gauge_colors.tolist(),
+            "trail_points": self.trail_points,
+            "fps": self.fps,
+            "frames_sent": self.frames_sent,
+            "updates": self.updates,
+            "clients": self.clients,
+            "own_views": self.own_views,
+        }
+
+
+@dataclass
+class _ClientView:
+    """One viewer: its settings, its GUI, and its client-scoped nodes while it needs them."""
+
+    client: viser.ClientHandle
+    prefs: ViewerPrefs = field(default_factory=ViewerPrefs)
+    dirty: bool = True  # settings changed since its nodes were last drawn
+    beam: Any = None
+    gauges: Any = None
+    trail: Any = None
+    ghost_hidden: Any = None
+
+
+class BeamScene:
+    """The 3D view. See the module docstring.
+
+    Parameters
+    ----------
+    model:
+        Gives the mode shapes, the beam section and the gauge positions.
+    host, port:
+        Where viser listens; ``port=0`` picks a free port (read it back from ``.port``).
+    max_fps:
+        Upper bound on frames drawn per second; samples arriving faster are coalesced.
+    """
+
+    def __init__(
+        self,
+        model: FlexLinkModel,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        max_fps: float = 60.0,
+        label: str = "FlexLink Lab",
+        verbose: bool = False,
+    ) -> None:
+        if not max_fps > 0:
+            raise ValueError(f"max_fps must be > 0, got {max_fps}")
+        self._min_period = 1.0 / max_fps
+        self._server = viser.ViserServer(host=host, port=port, label=label, verbose=verbose)
+        self._lock = threading.Lock()  # guards the pending sample, the views and the snapshot
+        self._frame_cond = threading.Condition(self._lock)
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._pending: SceneInput | None = None
+        self._last = SceneInput()
+        self._updates = 0
+        self._frame = 0
+        self._frame_times: deque[float] = deque(maxlen=240)
+        self._trail = TipTrail()
+        self._exaggeration = EXAGGERATION.default
+        self._views: dict[int, _ClientView] = {}
+        self._snapshot: SceneSnapshot | None = None
+        self._render_error: BaseException | None = None
+        self._sent_key: tuple[Any, ...] | None = None
+        self._force_send = True
+        self._frames_sent = 0
+        self._scene_lock = threading.Lock()  # one thread draws at a time
+        self._geo = BeamGeometry(model)
+        self._build_scene()
+        self._server.on_client_connect(self._add_viewer)
+        self._server.on_client_disconnect(self._remove_viewer)
+        self._render(SceneInput())
+        self._thread = threading.Thread(target=self._run, name="beam-scene", daemon=True)
+        self._thread.start()
+
+    # --- public API -----------------------------------------------------------------------
+    @property
+    def port(self) -> int:
+        """The port viser listens on."""
+        return self._server.get_port()
+
+    @property
+    def model(self) -> FlexLinkModel:
+        """The model whose mode shapes and section are drawn."""
+        return self._geo.model
+
+    @property
+    def server(self) -> viser.ViserServer:
+        return self._server
+
+    @property
+    def exaggeration(self) -> float:
+        """[-] exaggeration of the shared beam (what viewers at the defaults see)."""
+        return self._exaggeration
+
+    @exaggeration.setter
+    def exaggeration(self, value: float) -> None:
+        v = float(value)
+        if not (math.isfinite(v) and 0 < v <= _MAX_SHARED_EXAGGERATION):
+            raise ValueError(
+                f"exaggeration must be in (0, {_MAX_SHARED_EXAGGERATION:g}], got {value!r}"
+            )
+        self._exaggeration = v
+        self._redraw()
+
+    def show_row(self, row: npt.ArrayLike, columns: SceneColumns) -> None:
+        """Show a ring row; ``columns`` from ``SceneColumns.from_schema(schema)``, made once.
+        Returns at once."""
+        self._submit(SceneInput.from_row(row, columns))
+
+    def update(self, sample: Mapping[str, float], reference: float | None = None) -> None:
+        """Show ``sample`` (name → value: ``t``, ``hub_angle``, ``q_0``.. [m],
+        ``strain_0``..); ``reference`` [rad] is the ghost's angle, by default the sample's
+        ``reference``. Returns at once."""
+        self._submit(SceneInput.from_mapping(sample, reference))
+
+    def set_model(self, model: FlexLinkModel) -> None:
+        """Use another model (e.g. after ``PUT /api/model``): mode shapes, section, gauges.
+
+        The scene nodes stay; only their geometry changes (re-creating them would make every
+        client rebuild them, which is slow without a GPU).
+        """
+        with self._scene_lock:
+            n_gauges = self._geo.n_gauges
+            self._geo = BeamGeometry(model)
+            with self._server.atomic():
+                self._ghost_mesh.vertices = self._ghost_vertices().astype(np.float32)
+                self._clamp.position = (self._geo.hub_radius + 0.03, 0.0, BEAM_HEIGHT)
+                if self._geo.n_gauges != n_gauges:
+                    self._gauges = self._add_gauges(self._server.scene)
+            self._server.flush()
+            with self._lock:
+                views = list(self._views.values())
+            for view in views:
+                self._drop_own_nodes(view)  # rebuilt with the new geometry on the next frame
+                view.dirty = True
+        self._redraw()
+
+    def snapshot(self) -> SceneSnapshot:
+        """The state of the shared scene as last drawn."""
+        with self._lock:
+            assert self._snapshot is not None
+            return self._snapshot
+
+    def viewer_prefs(self) -> dict[int, ViewerPrefs]:
+        """Each connected viewer's settings, by viser client id."""
+        with self._lock:
+            return {cid: v.prefs for cid, v in self._views.items()}
+
+    def wait_for(
+        self, predicate: Callable[[SceneSnapshot], bool], timeout: float = 2.0
+    ) -> SceneSnapshot:
+        """Block until a drawn frame satisfies ``predicate``; returns its snapshot."""
+        deadline = time.monotonic() + timeout
+        with self._frame_cond:
+            while self._snapshot is None or not predicate(self._snapshot):
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TimeoutError(f"no frame satisfied the condition within {timeout} s")
+                self._frame_cond.wait(remaining)
+            return self._snapshot
+
+    def camera_preset(self, name: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(position, look_at) of a named preset: ``"top"`` or ``"oblique"``."""
+        reach = self._geo.arm
+        if name == "top":
+            return (0.0, -0.001, 2.9 * reach), (0.0, 0.0, 0.0)
+        if name == "oblique":
+            return (1.15 * reach, -1.05 * reach, 0.95 * reach), (0.35 * reach, 0.3 * reach, 0.0)
+        raise ValueError(f"unknown camera preset {name!r}; choose 'top' or 'oblique'")
+
+    def close(self) -> None:
+        """Stop drawing and stop viser. Safe to call twice."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout=2.0)
+        self._server.stop()
+
+    def __enter__(self) -> BeamScene:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- the shared scene -----------------------------------------------------------------
+    def _build_scene(self) -> None:
+        s = self._server
+        s.gui.configure_theme(show_share_button=False, show_logo=False, control_width="medium")
+        s.scene.set_up_direction("+z")
+        # No shadows and no image-based lighting: both cost a lot on machines without a GPU
+        # (software WebGL spent ~20 s compiling and prefiltering the environment map at load)
+        # and show nothing about the beam. A hemisphere light keeps the shading readable.
+        s.scene.configure_default_lights(cast_shadow=False)
+        s.scene.configure_environment_map(hdri=None)
+        s.scene.add_light_hemisphere(
+            "/sky", sky_color=(255, 255, 255), ground_color=(90, 90, 100), intensity=1.2
+        )
+        position, look_at = self.camera_preset("oblique")
+        s.initial_camera.position = position
+        s.initial_camera.look_at = look_at
+        s.scene.add_grid(
+            "/ground", width=3.0, height=3.0, cell_size=0.1, section_size=0.5, plane="xy"
+        )
+        # Motor body under the hub, the hub, and a clamp block that turns with the hub.
+        s.scene.add_cylinder(
+            "/motor", radius=0.05, height=0.09, color=(60, 60, 66), position=(0.0, 0.0, 0.045)
+        )
+        self._hub = s.scene.add_frame("/hub", show_axes=False)
+        s.scene.add_cylinder(
+            "/hub/disc", radius=0.035, height=0.05, color=(150, 150, 160), position=(0, 0, 0.115)
+        )
+        self._clamp = s.scene.add_box(
+            "/hub/clamp",
+            dimensions=(0.06, 0.02, 0.045),
+            color=(90, 90, 100),
+            position=(self._geo.hub_radius + 0.03, 0.0, BEAM_HEIGHT),
+        )
+        self._add_protractor()
+        self._ghost = s.scene.add_frame("/ghost", show_axes=False)
+        self._ghost_mesh = s.scene.add_mesh_simple(
+            "/ghost/beam",
+            self._ghost_vertices(),
+            self._geo.faces,
+            color=_GHOST_COLOR,
+            opacity=0.35,
+            flat_shading=True,
+            side="double",
+            cast_shadow=False,
+            receive_shadow=False,
+        )
+        self._beam = self._add_beam(s.scene)
+        self._gauges = self._add_gauges(s.scene)
+        self._trail_handle = self._add_trail(s.scene)
+
+    def _ghost_vertices(self) -> FloatArray:
+        # Drawn 4× thicker than the beam so that it stays visible from above.
+        return self._geo.straight(width_scale=0.98, thickness_scale=4.0)
+
+    # The beam, gauge and trail nodes are made the same way for the shared scene and for a
+    # viewer's own copies (``scene`` is ``server.scene`` or ``client.scene``).
+    def _add_beam(self, scene: Any) -> Any:
+        return scene.add_mesh_simple(
+            "/beam",
+            self._geo.straight(),
+            self._geo.faces,
+            color=_BEAM_COLOR,
+            flat_shading=True,
+            side="double",
+            cast_shadow=False,
+            receive_shadow=False,
+        )
+
+    def _add_gauges(self, scene: Any) -> Any:
+        n_g = self._geo.n_gauges
+        return scene.add_point_cloud(
+            "/gauges",
+            points=np.zeros((n_g, 3), dtype=np.float32),
+            colors=np.full((n_g, 3), 235, dtype=np.uint8),
+            point_size=0.035,
+            point_shape="circle",
+            precision="float32",
+            point_shading="flat",
+        )
+
+    def _add_trail(self, scene: Any, visible: bool = True) -> Any:
+        return scene.add_line_segments(
+            "/trail",
+            points=np.zeros((1, 2, 3)),
+            colors=(255, 255, 255),
+            thickness=3.0,
+            thickness_units="screen",
+            visible=visible,
+        )
+
+    def _add_protractor(self) -> None:
+        """A ring of angle ticks on the ground: every 15°, long ticks and labels every 90°."""
+        s = self._server
+        radius = self._geo.arm + 0.12
+        segs = []
+        for k in range(24):
+            a = math.radians(15 * k)
+            inner = radius - (0.08 if k % 6 == 0 else 0.035)
+            segs.append(
+                [
+                    [inner * math.cos(a), inner * math.sin(a), 0.002],
+                    [radius * math.cos(a), radius * math.sin(a), 0.002],
+                ]
+            )
+        ring = np.linspace(0, 2 * math.pi, 97)
+        for a0, a1 in zip(ring[:-1], ring[1:], strict=True):
+            segs.append(
+                [
+                    [radius * math.cos(a0), radius * math.sin(a0), 0.002],
+                    [radius * math.cos(a1), radius * math.sin(a1), 0.002],
+                ]
+            )
+        s.scene.add_line_segments(
+            "/protractor", points=np.array(segs), colors=(110, 110, 120), thickness=0.006
+        )
+        for deg in (0, 90, 180, 270):
+            a = math.radians(deg)
+            s.scene.add_label(
+                f"/protractor/label_{deg}",
+                f"{deg if deg <= 180 else deg - 360}°",
+                position=((radius + 0.1) * math.cos(a), (radius + 0.1) * math.sin(a), 0.01),
+                font_screen_scale=1.2,
+            )
+
+    # --- each viewer's own controls -------------------------------------------------------
+    def _add_viewer(self, client: viser.ClientHandle) -> None:
+        """Per-client GUI (viser calls this in its thread pool for every new connection)."""
+        view = _ClientView(client)
+        gui = client.gui
+
+        def slider(spec: ControlSpec) -> Any:
+            return gui.add_slider(
+                spec.label,
+                min=spec.min,
+                max=spec.max,
+                step=spec.step,
+                initial_value=spec.default,
+                hint=spec.hint,
+            )
+
+        exaggeration = slider(EXAGGERATION)
+        strain = slider(STRAIN_RANGE_UE)
+        ghost = gui.add_checkbox("Reference ghost", initial_value=True)
+        trail = gui.add_checkbox("Tip trail", initial_value=True)
+        top = gui.add_button("Top view", icon=viser.Icon.ARROW_DOWN)
+        oblique = gui.add_button("Oblique view", icon=viser.Icon.CUBE)
+
+        def numeric(handle: Any, shown: float, accepted: float) -> None:
+            if accepted != shown:  # NaN, ±inf or out of range: show the client what is used
+                handle.value = accepted
+
+        @exaggeration.on_update
+        def _(_: Any) -> None:
+            view.prefs = view.prefs.with_exaggeration(exaggeration.value)
+            numeric(exaggeration, exaggeration.value, view.prefs.exaggeration)
+            self._view_changed(view)
+
+        @strain.on_update
+        def _(_: Any) -> None:
+            view.prefs = view.prefs.with_strain_range_ue(strain.value)
+            numeric(strain, strain.value, view.prefs.strain_range_ue)
+            self._view_changed(view)
+
+        @ghost.on_update
+        def _(_: Any) -> None:
+            view.prefs = replace(view.prefs, ghost=bool(ghost.value))
+            self._view_changed(view)
+
+        @trail.on_update
+        def _(_: Any) -> None:
+            view.prefs = replace(view.prefs, trail=bool(trail.value))
+            self._view_changed(view)
+
+        @top.on_click
+        def _(_: Any) -> None:
+            self._apply_camera(client, "top")
+
+        @oblique.on_click
+        def _(_: Any) -> None:
+            self._apply_camera(client, "oblique")
+
+        with self._lock:
+            self._views[client.client_id] = view
+
+    def _remove_viewer(self, client: viser.ClientHandle) -> None:
+        # Its client-scoped nodes and GUI went with the connection; drop the bookkeeping.
+        with self._lock:
+            self._views.pop(client.client_id, None)
+
+    def _view_changed(self, view: _ClientView) -> None:
+        view.dirty = True
+        self._redraw()
+
+    def _apply_camera(self, client: viser.ClientHandle, name: str) -> None:
+        position, look_at = self.camera_preset(name)
+        with client.atomic():
+            client.camera.up_direction = (0.0, 0.0, 1.0)
+            client.camera.position = position
+            client.camera.look_at = look_at
+        client.flush()
+
+    def _drop_own_nodes(self, view: _ClientView) -> None:
+        for name in ("beam", "gauges", "trail", "ghost_hidden"):
+            handle = getattr(view, name)
+            if handle is not None:
+                handle.remove()
+                setattr(view, name, None)
+
+    def _draw_view(self, view: _ClientView, sample: SceneInput) -> None:
+        """Bring one viewer's client-scoped nodes in line with its settings and draw them."""
+        prefs, scene = view.prefs, view.client.scene
+        own = prefs.draws_own_beam
+        with view.client.atomic():
+            if prefs.ghost == (view.ghost_hidden is not None):
+                if prefs.ghost:
+                    view.ghost_hidden.remove()
+                    view.ghost_hidden = None
+                else:  # an invisible client-scoped variant shadows the shared ghost
+                    view.ghost_hidden = scene.add_mesh_simple(
+                        "/ghost/beam", self._ghost_vertices(), self._geo.faces, visible=False
+                    )
+            if own and view.beam is None:
+                view.beam = self._add_beam(scene)
+                view.gauges = self._add_gauges(scene)
+            elif not own and view.beam is not None:
+                view.beam.remove()
+                view.gauges.remove()
+                view.beam = view.gauges = None
+            wants_trail_node = own or not prefs.trail
+            if wants_trail_node and view.trail is None:
+                view.trail = self._add_trail(scene, visible=prefs.trail)
+            elif not wants_trail_node and view.trail is not None:
+                view.trail.remove()
+                view.trail = None
+            if view.trail is not None:
+                view.trail.visible = prefs.trail
+            if own:
+                pose = self._pose(sample, prefs.exaggeration, prefs.strain_scale)
+                view.beam.vertices = pose.vertices.astype(np.float32)
+                view.gauges.points = pose.gauge_points
+                view.gauges.colors = pose.gauge_colors
+                if prefs.trail:
+                    view.trail.points, view.trail.colors = self._trail.segments(
+                        self._geo.arm, prefs.exaggeration
+                    )
+        view.client.flush()
+        view.dirty = False
+
+    # --- drawing --------------------------------------------------------------------------
+    def _submit(self, sample: SceneInput) -> None:
+        with self._lock:
+            self._pending = sample
+            self._updates += 1
+        self._wake.set()
+
+    def _redraw(self) -> None:
+        """Draw the last sample again (after a settings change)."""
+        self._force_send = True
+        with self._lock:
+            if self._pending is None:
+                self._pending = self._last
+        self._wake.set()
+
+    def _run(self) -> None:
+        next_allowed = 0.0
+        while not self._stop.is_set():
+            self._wake.wait(timeout=0.5)
+            if self._stop.is_set():
+                break
+            now = time.monotonic()
+            if now < next_allowed:
+                # Coalesce: wait out the frame budget without spinning; new samples replace
+                # the pending one meanwhile.
+                self._stop.wait(next_allowed - now)
+                continue
+            self._wake.clear()
+            with self._lock:
+                pending, self._pending = self._pending, None
+            if pending is None:
+                continue
+            next_allowed = time.monotonic() + self._min_period
+            try:
+                self._render(pending)
+            except Exception as exc:  # keep drawing later frames; report the first failure
+                if self._render_error is None:
+                    self._render_error = exc
+
+    def _pose(self, sample: SceneInput, exaggeration: float, strain_scale: float) -> BeamPose:
+        return self._geo.pose(
+            sample.theta,
+            sample.q,
+            sample.strains,
+            exaggeration=exaggeration,
+            strain_scale=strain_scale,
+        )
+
+    def _render(self, sample: SceneInput) -> None:
+        with self._scene_lock:
+            geo, k = self._geo, self._exaggeration
+            pose = self._pose(sample, k, ViewerPrefs().strain_scale)
+            self._trail.add(sample.t, sample.theta, pose.w_tip, geo.arm)
+            # A still beam sends nothing: every update makes each client render (~250 ms of
+            # frames in viser's client), which costs laptops without a GPU dearly.
+            key = (
+                sample.theta,
+                sample.reference,
+                pose.vertices,
+                pose.gauge_colors,
+                len(self._trail),
+            )
+            send = self._force_send or self._visibly_changed(key)
+            if send:
+                self._force_send = False
+                self._sent_key = key
+                self._frames_sent += 1
+                trail_points, trail_colors = self._trail.segments(geo.arm, k)
+                with self._server.atomic():
+                    self._hub.wxyz = quat_z(sample.theta)
+                    self._ghost.wxyz = quat_z(sample.reference)
+                    self._beam.vertices = pose.vertices.astype(np.float32)
+                    self._gauges.points = pose.gauge_points
+                    self._gauges.colors = pose.gauge_colors
+                    self._trail_handle.points = trail_points
+                    self._trail_handle.colors = trail_colors
+                self._server.flush()
+            with self._lock:
+                views = [v for v in self._views.values() if v.dirty or (send and v.beam)]
+            for view in views:
+                self._draw_view(view, sample)
+            self._publish(sample, pose, k)
+
+    def _publish(self, sample: SceneInput, pose: BeamPose, k: float) -> None:
+        now = time.monotonic()
+        with self._frame_cond:
+            self._frame += 1
+            self._frame_times.append(now)
+            recent = sum(1 for x in self._frame_times if x > now - 1.0)
+            self._last = sample
+            self._snapshot = SceneSnapshot(
+                frame=self._frame,
+                t=sample.t,
+                hub_angle=sample.theta,
+                reference=sample.reference,
+                exaggeration=k,
+                tip=pose.tip,
+                beam_vertices=pose.vertices,
+                gauge_points=pose.gauge_points.astype(float),
+                gauge_colors=pose.gauge_colors,
+                trail_points=len(self._trail),
+                fps=float(recent),
+                frames_sent=self._frames_sent,
+                updates=self._updates,
+                clients=len(self._server.get_clients()),
+                own_views=sum(1 for v in self._views.values() if v.beam is not None),
+            )
+            self._frame_cond.notify_all()
+
+    def _visibly_changed(self, key: tuple[Any, ...]) -> bool:
+        """Whether the frame differs from the last one sent by more than 0.01 mm / 10 µrad."""
+        last = self._sent_key
+        if last is None:
+            return True
+        theta, reference, vertices, colors, trail = key
+        return (
+            abs(theta - last[0]) > _STILL_RAD
+            or abs(reference - last[1]) > _STILL_RAD
+            or vertices.shape != last[2].shape
+            or float(np.max(np.abs(vertices - last[2]))) > _STILL_M
+            or not np.array_equal(colors, last[3])
+            or trail != last[4]
+        )
