@@ -13,7 +13,7 @@ import scipy.linalg
 
 from .model import FlexLinkModel
 
-__all__ = ["Plant", "BatchPlant", "discretize", "replay_states"]
+__all__ = ["Plant", "BatchPlant", "discretize", "split_gammas", "replay_states"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -28,6 +28,22 @@ def discretize(A: FloatArray, B: FloatArray, dt: float) -> tuple[FloatArray, Flo
     aug[:n, n:] = B
     E = scipy.linalg.expm(aug * dt)
     return E[:n, :n].copy(), E[:n, n:].copy()
+
+
+def split_gammas(
+    A: FloatArray, B: FloatArray, dt: float, first: float
+) -> tuple[FloatArray, FloatArray]:
+    """(Γ_a, Γ_b) of a period whose input is u_a for ``first`` [s], then u_b for the rest.
+
+    s[k+1] = Φ s[k] + Γ_a u_a + Γ_b u_b with Γ_a = e^{A(dt−first)} Γ(first) and
+    Γ_b = Γ(dt − first): the exact ZOH step split at ``first`` (a transport delay's fraction of
+    a period). Γ_a + Γ_b is the whole period's Γ.
+    """
+    if not (np.isfinite(first) and 0.0 < first < dt):
+        raise ValueError(f"first must be in (0, dt={dt}), got {first}")
+    _, gamma_first = discretize(A, B, first)
+    phi_rest, gamma_rest = discretize(A, B, dt - first)
+    return phi_rest @ gamma_first, gamma_rest
 
 
 def replay_states(

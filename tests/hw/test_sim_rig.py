@@ -131,6 +131,102 @@ def test_transport_delay_shifts_the_response_by_the_delay() -> None:
     assert first_motion(0.02) == pytest.approx(0.02, abs=1e-9)
 
 
+def _fine_reference(delay_s: float, commands: np.ndarray, dt: float, fine: float) -> np.ndarray:
+    """States at every period of the same plant, integrated independently: an exact ZOH on a
+    grid of ``fine`` [s] (delay a whole number of fine steps), the delayed torque held per
+    fine step. Exact for piecewise-constant torque switching on the fine grid."""
+    from scipy.linalg import expm
+
+    rig = SimRig(clock="virtual")
+    A, B = rig.model.A, rig.model.B
+    n = A.shape[0]
+    aug = np.zeros((n + 1, n + 1))
+    aug[:n, :n], aug[:n, n:] = A, B
+    E = expm(aug * fine)
+    phi, gamma = E[:n, :n], E[:n, n]
+    per = int(round(dt / fine))
+    lag = int(round(delay_s / fine))
+    u_fine = np.concatenate([np.zeros(lag), np.repeat(commands, per)])
+    x = np.zeros(n)
+    out = [x.copy()]
+    for j in range(commands.size * per):
+        x = phi @ x + gamma * u_fine[j]
+        if (j + 1) % per == 0:
+            out.append(x.copy())
+    return np.array(out)
+
+
+@pytest.mark.parametrize("delay_s", [0.0004, 0.0015])
+def test_fractional_transport_delay_is_exact(delay_s: float) -> None:
+    """Issue 12: a delay below (or between) whole periods acts as itself. Against a 10 µs
+    exact-ZOH integration of the delayed torque: agreement to 1e-12 of the motion (both are
+    exact, only rounding differs), while rounding the delay to whole periods, as before,
+    misses by ~1e-2 of it."""
+    rng = np.random.default_rng(1)
+    commands = rng.uniform(-1.0, 1.0, 40)
+    rig = SimRig(clock="virtual", actuator=ActuatorOptions(delay_s=delay_s))
+    rig.configure()
+    rig.activate()
+    states = [rig.true_state]
+    for u in commands:
+        rig.write(float(u))
+        rig.advance(rig.dt)
+        states.append(rig.true_state)
+    got = np.array(states)
+    want = _fine_reference(delay_s, commands, rig.dt, 1e-5)
+    scale = np.max(np.abs(want))
+    assert np.max(np.abs(got - want)) < 1e-12 * scale + 1e-15
+    rounded = _fine_reference(round(delay_s / rig.dt) * rig.dt, commands, rig.dt, 1e-5)
+    assert np.max(np.abs(rounded - want)) > 1e-2 * scale
+    assert rig.capabilities.transport_delay_s == delay_s
+
+
+def test_motor_current_loop_lags_and_the_voltage_limit_caps_the_torque() -> None:
+    from controlcore.simrig import MotorOptions
+
+    kt, bw = 0.5, 100.0
+    rig = SimRig(
+        clock="virtual", motor=MotorOptions(torque_constant_nm_per_a=kt, current_bandwidth_hz=bw)
+    )
+    rig.configure()
+    rig.activate()
+    rig.write(1.0)
+    rig.advance(rig.dt)
+    # first period: i(t) = i*(1 − e^{−ωt}), mean torque = τ (1 − (1 − e^{−ω dt})/(ω dt))
+    x = 2 * math.pi * bw * rig.dt
+    assert rig.applied_torque == pytest.approx(1.0 * (1 - (1 - math.exp(-x)) / x), rel=1e-12)
+    weak = SimRig(clock="virtual", motor=MotorOptions(voltage_limit_v=1.0, resistance_ohm=2.0))
+    weak.configure()
+    weak.activate()
+    weak.write(3.0)
+    weak.advance(0.02)
+    # The current is capped at (V − K_t θ̇)/R: 0.5 A at rest, less as the back-EMF grows.
+    # 2 %: the rig evaluates the cap at the period's start speed and the current trails the
+    # falling cap by its 1.6 ms time constant (about 1 % here).
+    emf = 0.5 * weak.true_state[weak.model.n_modes + 1]
+    assert weak.applied_torque == pytest.approx(0.5 * (1.0 - emf) / 2.0, rel=0.02)
+    assert weak.applied_torque < 0.25
+
+
+def test_anti_alias_filter_lags_the_gauges_and_keeps_their_dc_gain() -> None:
+    def gauge_trace(filter_hz: float | None) -> np.ndarray:
+        rig = SimRig(clock="virtual", gauge_filter_hz=filter_hz, params=None)
+        rig.configure()
+        rig.activate()
+        out = []
+        for _ in range(400):
+            rig.write(0.2)
+            rig.advance(rig.dt)
+            out.append(rig.read().strains[0])
+        return np.array(out)
+
+    raw, slow = gauge_trace(None), gauge_trace(20.0)
+    # 20 Hz first order: the filtered strain lags the raw one during the move
+    assert abs(slow[5]) < 0.7 * abs(raw[5])
+    # first-order response to the first ~ms of strain: well below it, same sign
+    assert np.sign(slow[20]) == np.sign(raw[20])
+
+
 def test_same_seed_same_readings_and_noise_differs_by_seed() -> None:
     def trace(seed: int) -> np.ndarray:
         rig = SimRig(clock="virtual", gauge_noise_v=0.01, seed=seed)
@@ -147,19 +243,35 @@ def test_same_seed_same_readings_and_noise_differs_by_seed() -> None:
     assert not np.array_equal(trace(3), trace(4))
 
 
-def test_virtual_clock_moves_only_when_advanced_and_realtime_follows_the_wall() -> None:
+def test_virtual_clock_moves_only_when_advanced() -> None:
     rig = SimRig(clock="virtual")
     rig.configure()
     t0 = rig.read().t
     assert rig.read().t == t0
     rig.advance(0.01)
     assert rig.now() == pytest.approx(t0 + 0.01)
-    rt = SimRig(clock="realtime")
-    rt.configure()
-    first = rt.read().t
-    time.sleep(0.05)
-    elapsed = rt.read().t - first
-    assert 0.04 <= elapsed <= 0.5  # caught up with the wall clock, in whole periods
+
+
+def test_realtime_clock_moves_in_lockstep_and_reports_the_realtime_factor() -> None:
+    """Issue 12: each read after the first advances one period, whatever the wall clock did
+    (a stall slows simulated time instead of replaying it with the old torque), and the state
+    equals a virtual rig fed the same commands."""
+    rt, vt = SimRig(clock="realtime"), SimRig(clock="virtual")
+    for rig in (rt, vt):
+        rig.configure()
+        rig.activate()
+    assert rt.read().t == vt.read().t == 0.0
+    for k, torque in enumerate((0.4, -0.2, 0.7)):
+        rt.write(torque)
+        vt.write(torque)
+        if k == 1:
+            time.sleep(0.05)  # a stall of 50 periods between two cycles (not a synchronisation)
+        vt.advance(vt.dt)
+        assert rt.read().t == pytest.approx((k + 1) * rt.dt, abs=1e-12)
+        vt.read()
+        np.testing.assert_array_equal(rt.true_state, vt.true_state)
+    # 3 periods of plant time over >= 50 ms of wall time
+    assert 0.0 < rt.realtime_factor < 3 * rt.dt / 0.05 + 1e-9
 
 
 def test_retime_keeps_the_physical_state() -> None:
@@ -186,8 +298,35 @@ def test_retime_keeps_the_physical_state() -> None:
         {"delay_s": 0.5},
         {"coulomb_friction_nm": math.nan},
         {"coulomb_velocity_rad_s": 0.0},
+        {"delay_s": -1e-4},
     ],
 )
 def test_actuator_options_refuse_unphysical_values(bad: dict) -> None:
     with pytest.raises(ValueError):
         ActuatorOptions(**bad)
+
+
+def test_sim_rig_config_builds_updates_and_names_the_field() -> None:
+    from controlcore.simrig import SimRigConfig, SimRigConfigError
+
+    cfg = SimRigConfig()
+    assert cfg.n_modes == 5 and cfg.actuator.delay_s == 0.0  # default delay stays 0 for now
+    new = cfg.updated({"payload_mass": 0.1, "delay_s": 0.0015, "encoder_counts_per_rev": 1024})
+    assert new.params["payload_mass"] == 0.1 and cfg.params["payload_mass"] == 0.0
+    rig = new.build(500.0, "virtual")
+    assert rig.dt == 0.002 and rig.encoder.counts_per_rev == 1024
+    assert SimRigConfig.from_rig(rig) == new
+    assert rig.configure().transport_delay_s == 0.0015
+    # JSON round trip: one description in, the same out
+    assert SimRigConfig.model_validate(new.model_dump(mode="json")) == new
+    for changes, field in (
+        ({"payload_mass": -1.0}, "payload_mass"),
+        ({"delay_s": 0.5}, "delay_s"),
+        ({"warp_drive": 1}, "warp_drive"),
+        ({"n_modes": 0}, "n_modes"),
+        ({"voltage_limit_v": 0.0}, "voltage_limit_v"),
+    ):
+        with pytest.raises(SimRigConfigError) as info:
+            cfg.updated(changes)
+        assert info.value.field == field, (changes, info.value)
+    assert cfg.updated({"torque_constant_nm_per_a": 0.3}).motor is not None
