@@ -3,13 +3,20 @@
 from __future__ import annotations
 
 import math
+import socket
 import threading
 import time
 from collections.abc import Iterator
 
+import msgspec
 import numpy as np
 import pytest
+import uvicorn
 import viser
+import websockets
+import websockets.exceptions
+import websockets.sync.client
+import zstandard
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
@@ -337,3 +344,229 @@ def test_update_from_many_threads_is_safe(scene: BeamScene) -> None:
     # Still drawing afterwards, without an error from any frame.
     assert draw(scene, {"t": 600.0, "hub_angle": 0.25}).hub_angle == 0.25
     assert scene._render_error is None
+
+
+# --- schema rows --------------------------------------------------------------------------------
+def test_show_row_reads_the_row_by_the_schemas_indices(scene: BeamScene) -> None:
+    layout = SampleLayout(n_gauges=3, n_modal=3)
+    cols = SceneColumns.from_schema(layout)
+    row = np.zeros(layout.width)
+    row[layout.index["t"]] = 700.0
+    row[layout.index["hub_angle"]] = 0.4
+    row[layout.index["reference"]] = 0.9
+    row[layout.modal_slice] = [0.01, 0.002, 0.0]
+    row[layout.strain_slice] = [250e-6, 0.0, math.nan]  # a NaN is drawn as 0, not as a hole
+    scene.show_row(row, cols)
+    by_row = scene.wait_for(lambda s: s.t == 700.0, timeout=5.0)
+    by_name = draw(
+        scene,
+        {"t": 701.0, "hub_angle": 0.4, "q_0": 0.01, "q_1": 0.002, "q_2": 0.0, "strain_0": 250e-6},
+        reference=0.9,
+    )
+    np.testing.assert_array_equal(by_row.beam_vertices, by_name.beam_vertices)
+    np.testing.assert_array_equal(by_row.gauge_colors, by_name.gauge_colors)
+    assert by_row.reference == 0.9
+    with pytest.raises(ValueError, match="column 'hub_angle'"):
+
+        class NoAngle:
+            index = {"t": 0, "reference": 1}
+            strain_slice = modal_slice = slice(0, 0)
+
+        SceneColumns.from_schema(NoAngle())
+
+
+# --- values from viewers ------------------------------------------------------------------------
+def test_control_values_are_clamped_and_finite_checked() -> None:
+    assert EXAGGERATION.clamp(1e9) == EXAGGERATION.max == 50.0
+    assert EXAGGERATION.clamp(-3.0) == EXAGGERATION.min == 1.0
+    assert EXAGGERATION.clamp(7.5) == 7.5
+    for bad in (math.nan, math.inf, -math.inf, "x", None, 10**400):
+        assert EXAGGERATION.clamp(bad, last=4.0) == 4.0
+    assert STRAIN_RANGE_UE.clamp(math.nan) == 300.0  # no last value: the default
+    prefs = ViewerPrefs().with_exaggeration(math.nan)
+    assert prefs == ViewerPrefs() and not prefs.draws_own_beam
+    assert ViewerPrefs().with_strain_range_ue(1e6).strain_scale == pytest.approx(2000e-6)
+
+
+# --- real viewers over a real server ------------------------------------------------------------
+VISER_PROTOCOL = f"viser-v{viser.__version__}"
+RELAY_CAP = 4
+
+
+def decode_viser_frame(data: bytes) -> list[dict]:
+    """viser's server → client frame: sizes, zstd msgpack of the messages, raw buffers."""
+    inner_len = int.from_bytes(data[0:8], "little")
+    comp_len = int.from_bytes(data[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(
+        data[16 : 16 + comp_len], max_output_size=inner_len
+    )
+    return msgspec.msgpack.decode(inner)["messages"]
+
+
+class Viewer:
+    """A scripted browser tab on ``WS /viser``: reads viser's messages, sends GUI updates."""
+
+    def __init__(self, base: str) -> None:
+        self.ws = websockets.sync.client.connect(
+            f"{base}/viser",
+            subprotocols=[websockets.Subprotocol(VISER_PROTOCOL)],
+            max_size=None,
+            compression=None,
+            open_timeout=10,
+        )
+        self.seen: list[dict] = []
+        # A browser's first message: its camera. viser makes it a client (connect callbacks,
+        # per-client GUI) only then.
+        camera = {
+            "type": "ViewerCameraMessage",
+            "wxyz": (1.0, 0.0, 0.0, 0.0),
+            "position": (1.0, -1.0, 1.0),
+            "fov": 1.0,
+            "near": 0.01,
+            "far": 100.0,
+            "image_height": 480,
+            "image_width": 640,
+            "look_at": (0.0, 0.0, 0.0),
+            "up_direction": (0.0, 0.0, 1.0),
+        }
+        self.ws.send(msgspec.msgpack.encode(camera))
+
+    def wait_for(self, pred, timeout: float = 10.0) -> dict:
+        """The first message (already seen or arriving within ``timeout``) matching ``pred``."""
+        for m in self.seen:
+            if pred(m):
+                return m
+        deadline = time.monotonic() + timeout
+        while True:
+            data = self.ws.recv(timeout=max(deadline - time.monotonic(), 0.001))
+            for m in decode_viser_frame(data):
+                self.seen.append(m)
+                if pred(m):
+                    return m
+
+    def gui_uuid(self, label: str) -> str:
+        return self.wait_for(lambda m: m.get("props", {}).get("label") == label)["uuid"]
+
+    def send_gui(self, uuid: str, value: object) -> None:
+        msg = {"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": value}}
+        self.ws.send(msgspec.msgpack.encode(msg))
+
+    def echo(self, uuid: str, timeout: float = 10.0) -> dict:
+        """The next GUI update the server sends this viewer for ``uuid``."""
+        start = len(self.seen)
+        deadline = time.monotonic() + timeout
+        while True:
+            for m in self.seen[start:]:
+                if m["type"] == "GuiUpdateMessage" and m["uuid"] == uuid:
+                    return m["updates"]
+            start = len(self.seen)
+            data = self.ws.recv(timeout=max(deadline - time.monotonic(), 0.001))
+            self.seen.extend(decode_viser_frame(data))
+
+    def close(self) -> None:
+        self.ws.close()
+
+
+def wait_until(pred, timeout_s: float, what: str) -> None:
+    """Bounded poll of server-side state that has no event to wait on."""
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.005)
+
+
+@pytest.fixture(scope="module")
+def live(scene: BeamScene) -> Iterator[tuple[str, FastAPI]]:
+    """A real uvicorn server on loopback with the router, the module's scene and a small cap."""
+    app = FastAPI()
+    app.include_router(router)
+    attach_scene(app, scene, max_relay_clients=RELAY_CAP)
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    sock.listen(64)
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off"))
+    th = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    th.start()
+    wait_until(lambda: server.started, 20.0, "uvicorn to start")
+    try:
+        yield f"ws://127.0.0.1:{sock.getsockname()[1]}", app
+    finally:
+        server.should_exit = True
+        th.join(timeout=10)
+        sock.close()
+
+
+def test_a_viewers_gui_changes_only_its_own_view_and_values_are_clamped(
+    live: tuple[str, FastAPI], scene: BeamScene
+) -> None:
+    base, _ = live
+    a, b = Viewer(base), Viewer(base)
+    try:
+        ua, ub = a.gui_uuid("Deflection ×"), b.gui_uuid("Deflection ×")
+        assert ua != ub  # each viewer has its own control
+        wait_until(lambda: len(scene.viewer_prefs()) >= 2, 10.0, "both viewers registered")
+        a.send_gui(ua, 1e9)  # the attack of issue 13 item 6
+        assert a.echo(ua)["value"] == 50.0  # clamped, and A is shown what is used
+        prefs = scene.viewer_prefs()
+        assert sorted(p.exaggeration for p in prefs.values()) == [1.0] * (len(prefs) - 1) + [50.0]
+        a.send_gui(ua, math.nan)
+        assert a.echo(ua)["value"] == 50.0  # NaN keeps the last good value
+        a.send_gui(ub, 30.0)  # B's control, from A's connection: not A's to change
+        a.send_gui(ua, 7.0)
+        wait_until(
+            lambda: 7.0 in [p.exaggeration for p in scene.viewer_prefs().values()], 10.0, "7×"
+        )
+        assert sorted(p.exaggeration for p in scene.viewer_prefs().values())[-1] == 7.0
+        # The shared beam, what B and everyone else see, is untouched; A draws its own.
+        snap = draw(scene, {"t": 800.0, "hub_angle": 0.2, "q_0": 0.01})
+        assert snap.exaggeration == 1.0 and snap.own_views == 1
+        # A was sent a beam of its own: a mesh named /beam after its first GUI change.
+        a.wait_for(lambda m: m["type"] == "MeshMessage" and m.get("name") == "/beam", 5.0)
+        assert sum(m.get("name") == "/beam" for m in a.seen if m["type"] == "MeshMessage") == 2
+        assert sum(m.get("name") == "/beam" for m in b.seen if m["type"] == "MeshMessage") == 1
+    finally:
+        a.close()
+        b.close()
+    wait_until(lambda: scene.viewer_prefs() == {}, 10.0, "viewers released")
+    assert scene.snapshot().own_views <= 1  # recounted on the next frame
+    assert draw(scene, {"t": 801.0, "hub_angle": 0.3}).own_views == 0
+
+
+def test_the_relay_refuses_viewers_beyond_its_cap_with_1013_and_frees_their_slots(
+    live: tuple[str, FastAPI], scene: BeamScene
+) -> None:
+    base, app = live
+    limit = relay_limit_of(app)
+    wait_until(lambda: limit.active == 0, 10.0, "earlier relays closed")
+    viewers = [Viewer(base) for _ in range(RELAY_CAP)]
+    try:
+        for v in viewers:
+            v.wait_for(lambda m: True)  # relayed: viser's first messages arrived
+        assert limit.active == RELAY_CAP
+        # One more: the handshake completes (the browser sees a close with a reason, not a
+        # failed upgrade), then the close.
+        with (
+            websockets.sync.client.connect(
+                f"{base}/viser", subprotocols=[websockets.Subprotocol(VISER_PROTOCOL)]
+            ) as extra,
+            pytest.raises(websockets.exceptions.ConnectionClosed) as closed,
+        ):
+            assert extra.subprotocol == VISER_PROTOCOL
+            extra.recv(timeout=10)
+        assert closed.value.rcvd is not None
+        assert (closed.value.rcvd.code, closed.value.rcvd.reason) == (1013, "too many clients")
+        assert limit.refused >= 1 and limit.active == RELAY_CAP
+    finally:
+        for v in viewers:
+            v.close()
+    # Every slot, upstream connection and viser client state is released.
+    wait_until(lambda: limit.active == 0, 10.0, "relay slots released")
+    wait_until(lambda: len(scene.server.get_clients()) == 0, 10.0, "viser clients released")
+    wait_until(lambda: scene.viewer_prefs() == {}, 10.0, "viewer state released")
+    again = Viewer(base)
+    try:
+        again.wait_for(lambda m: True)
+        assert limit.active == 1
+    finally:
+        again.close()
