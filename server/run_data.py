@@ -1,0 +1,290 @@
+"""A recorded run read from its directory alone (``meta.json`` + ``samples.csv``).
+
+Everything that exports, compares, plots or decimates a run starts here, so none of it depends
+on the live loop: a run is a pure function of its folder (the layout is ``server.recorder``'s).
+
+The CSV is read in chunks of whole lines (``iter_chunks``), never all at once unless asked
+(``load``). A header may carry units (``hub_angle [rad]``) or not; a units row under a plain
+header is skipped too, so a file from an older or newer recorder reads the same.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from .recorder import META, SAMPLES, RunNotFound
+
+__all__ = [
+    "RunData",
+    "open_run",
+    "run_dir",
+    "column_units",
+    "parse_header",
+    "CHUNK_ROWS",
+]
+
+FloatArray = npt.NDArray[np.float64]
+CHUNK_ROWS = 50_000  # rows per chunk: ~8 MB of float64 at 19 columns, a few ms to parse
+_CHUNK_BYTES = 1 << 22
+_UNIT_IN_NAME = re.compile(r"^\s*([^\[\]]+?)\s*\[([^\[\]]*)\]\s*$")
+
+# Units of the recorder's columns when controlcore.signals.SampleSchema is not there yet
+# (SampleLayout's comments, in SI). Strains are dimensionless ("1"), mode is a code.
+_FALLBACK_UNITS = {
+    "t": "s",
+    "hub_angle": "rad",
+    "hub_rate": "rad/s",
+    "tip_deflection": "m",
+    "tip_angle": "rad",
+    "root_moment": "N m",
+    "torque": "N m",
+    "torque_requested": "N m",
+    "reference": "rad",
+    "reference_rate": "rad/s",
+    "mode": "1",
+    "exec_time": "s",
+    "period_error": "s",
+}
+_FALLBACK_PREFIX = {"strain_": "1", "q_": "m"}
+
+
+def column_units(fields: Sequence[str]) -> dict[str, str]:
+    """Unit of each column: from the sample schema where it knows the name, else SI defaults."""
+    schema_unit = _schema_units(fields)
+    out = {}
+    for name in fields:
+        unit = schema_unit.get(name)
+        if unit is None:
+            unit = _FALLBACK_UNITS.get(name)
+        if unit is None:
+            unit = next((u for p, u in _FALLBACK_PREFIX.items() if name.startswith(p)), "")
+        out[name] = unit
+    return out
+
+
+def _schema_units(fields: Sequence[str]) -> dict[str, str]:
+    """Units from controlcore.signals.SampleSchema (H2's schema) when it is importable."""
+    try:
+        from controlcore.signals import SampleSchema  # type: ignore[attr-defined]
+    except ImportError:
+        return {}
+    n_gauges = sum(1 for f in fields if f.startswith("strain_"))
+    n_modal = sum(1 for f in fields if re.fullmatch(r"q_\d+", f))
+    try:
+        schema = SampleSchema(n_gauges=n_gauges, n_modal=n_modal)
+        return {c.name: c.unit for c in schema.columns}
+    except (TypeError, ValueError, AttributeError):
+        return {}
+
+
+def parse_header(line: str) -> tuple[list[str], dict[str, str]]:
+    """Column names and the units written in them (``name [unit]``) of a CSV header line."""
+    names, units = [], {}
+    for cell in line.strip().split(","):
+        m = _UNIT_IN_NAME.match(cell)
+        name = m.group(1) if m else cell.strip()
+        names.append(name)
+        if m:
+            units[name] = m.group(2)
+    return names, units
+
+
+def _is_numeric_row(line: str) -> bool:
+    try:
+        [float(x) for x in line.split(",")]
+    except ValueError:
+        return False
+    return True
+
+
+def run_dir(data_dir: Path, run_id: int) -> Path:
+    """The folder of run ``run_id`` under the recorder's data directory (RunNotFound if none)."""
+    path = Path(data_dir) / f"run-{int(run_id):06d}"
+    if not (path / META).is_file():
+        raise RunNotFound(run_id)
+    return path
+
+
+@dataclass
+class RunData:
+    """One recorded run's files: metadata, columns, units, and chunked access to the rows."""
+
+    path: Path
+    meta: dict[str, Any]
+    fields: list[str]
+    units: dict[str, str]
+    data_offset: int  # [bytes] where the first data row starts in samples.csv
+    _index: dict[str, int] = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        self._index = {name: k for k, name in enumerate(self.fields)}
+
+    @property
+    def run_id(self) -> int:
+        return int(self.meta.get("id") or int(self.path.name.split("-")[-1]))
+
+    @property
+    def csv_path(self) -> Path:
+        return self.path / SAMPLES
+
+    @property
+    def final(self) -> bool:
+        """The CSV will not grow any more (the recorder closed it)."""
+        return self.meta.get("status") != "recording"
+
+    def col(self, name: str) -> int:
+        """Column index of ``name`` (KeyError naming it and the columns there are)."""
+        try:
+            return self._index[name]
+        except KeyError:
+            raise KeyError(f"no column {name!r}; the run has {', '.join(self.fields)}") from None
+
+    def iter_lines(self, rows: int = CHUNK_ROWS) -> Iterator[list[str]]:
+        """The data rows as text, ``rows`` complete lines at a time (a half-written or
+        malformed last line is left out, as the recorder's reader does)."""
+        width = len(self.fields)
+        with open(self.csv_path, "rb") as f:
+            f.seek(self.data_offset)
+            rest = b""
+            batch: list[str] = []
+            while True:
+                block = f.read(_CHUNK_BYTES)
+                if not block:
+                    break
+                block = rest + block
+                cut = block.rfind(b"\n")
+                if cut < 0:
+                    rest = block
+                    continue
+                rest = block[cut + 1 :]
+                for line in block[:cut].decode("utf-8").split("\n"):
+                    if line and line.count(",") == width - 1:
+                        batch.append(line.rstrip("\r"))
+                    if len(batch) >= rows:
+                        yield batch
+                        batch = []
+            if batch:
+                yield batch
+
+    def iter_chunks(self, rows: int = CHUNK_ROWS) -> Iterator[FloatArray]:
+        """The data rows as float64 arrays of shape (≤rows, n_columns)."""
+        for lines in self.iter_lines(rows):
+            yield np.loadtxt(lines, delimiter=",", ndmin=2, dtype=np.float64)
+
+    def load(self) -> FloatArray:
+        """All rows at once (short runs, metrics); shape (n_rows, n_columns)."""
+        chunks = list(self.iter_chunks())
+        if not chunks:
+            return np.empty((0, len(self.fields)))
+        return np.concatenate(chunks) if len(chunks) > 1 else chunks[0]
+
+    def columns(self, names: Sequence[str] | None = None) -> dict[str, FloatArray]:
+        """Whole columns by name (through the binary sidecar: only these columns are read)."""
+        from .envelopes import column_store
+
+        store = column_store(self)
+        return {n: np.asarray(store[self.col(n)]) for n in (names or self.fields)}
+
+    # --- metadata views ------------------------------------------------------------------
+    @property
+    def controller(self) -> dict[str, Any]:
+        return dict(self.meta.get("controller") or {})
+
+    @property
+    def reference(self) -> dict[str, Any]:
+        return dict(self.meta.get("reference") or {})
+
+    def label(self) -> str:
+        """A legend label, e.g. ``run 3: joint_pd kp=1.5 kd=0.6``."""
+        return f"run {self.run_id}: {controller_text(self.controller)}"
+
+    def events_timeline(self, t: FloatArray | None = None) -> list[dict[str, Any]]:
+        """Recorded events and supervisor transitions in time order, each with ``t_s``
+        (seconds from the run's first row) when it can be placed, and ``wall_time``.
+
+        Events carry the loop sequence number ``seq`` of the row they took effect at
+        (row index = seq − start_seq); transitions carry the loop clock ``t``. ``t`` is the
+        run's time column (loaded here from the sidecar when not given).
+        """
+        if t is None:
+            t = self.columns(["t"])["t"] if "t" in self._index else np.empty(0)
+        t0 = float(t[0]) if t.size else 0.0
+        start_seq = self.meta.get("start_seq")
+        started = self.meta.get("started_at")
+        out: list[dict[str, Any]] = []
+        for ev in self.meta.get("events") or []:
+            item = {"kind": ev.get("kind", "event"), **ev}
+            k = None
+            if isinstance(ev.get("seq"), int | float) and isinstance(start_seq, int | float):
+                k = int(ev["seq"]) - int(start_seq)
+            if k is not None and t.size:
+                item["t_s"] = float(t[min(max(k, 0), t.size - 1)] - t0)
+            elif isinstance(ev.get("wall_time"), int | float) and isinstance(started, int | float):
+                item["t_s"] = float(ev["wall_time"] - started)
+            out.append(item)
+        # Transitions carry the loop clock; the CSV's t is the loop clock less t0_s (when the
+        # recorder shifts it to start at 0) or the loop clock itself (older runs).
+        shift = float(self.meta.get("t0_s") or 0.0)
+        for tr in self.meta.get("transitions") or []:
+            item = {"kind": "transition", **tr}
+            if isinstance(tr.get("t"), int | float) and t.size:
+                item["t_s"] = float(tr["t"] - shift - t0)
+            out.append(item)
+        out.sort(key=lambda e: (e.get("t_s") is None, e.get("t_s") or 0.0))
+        return out
+
+    def gain_history(self, t: FloatArray | None = None) -> list[dict[str, Any]]:
+        """The gains in force over the run: the initial set, then one entry per change."""
+        history = [{"t_s": 0.0, "controller": self.controller.get("name"),
+                    "gains": self.controller.get("gains") or {}}]  # fmt: skip
+        for ev in self.events_timeline(t):
+            if ev["kind"] in ("gains", "controller") and isinstance(ev.get("gains"), dict):
+                history.append(
+                    {
+                        "t_s": ev.get("t_s"),
+                        "controller": ev.get("name", history[-1]["controller"]),
+                        "gains": ev["gains"],
+                    }  # fmt: skip
+                )
+        return history
+
+
+def controller_text(controller: dict[str, Any]) -> str:
+    """``joint_pd kp=1.5 kd=0.6``: the gains in the order given, numbers shortened."""
+    gains = controller.get("gains") or {}
+    parts = [str(controller.get("name") or "?")]
+    for k, v in gains.items():
+        parts.append(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}")
+    return " ".join(parts)
+
+
+def open_run(path: Path) -> RunData:
+    """Read a run directory's metadata and CSV header (not its rows)."""
+    path = Path(path)
+    try:
+        meta = json.loads((path / META).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise RunNotFound(path.name) from exc
+    csv = path / SAMPLES
+    with open(csv, "rb") as f:
+        header = f.readline()
+        offset = len(header)
+        second = f.readline()
+    names, units = parse_header(header.decode("utf-8"))
+    if second.endswith(b"\n") and not _is_numeric_row(second.decode("utf-8").strip()):
+        # A units row under a plain header.
+        cells = second.decode("utf-8").strip().split(",")
+        if len(cells) == len(names):
+            units.update({n: u.strip().strip("[]") for n, u in zip(names, cells, strict=True)})
+            offset += len(second)
+    all_units = column_units(names)
+    all_units.update(units)
+    return RunData(path, meta, names, all_units, offset)

@@ -1,0 +1,238 @@
+"""Exports of recorded runs over a real uvicorn: MCAP, MAT and CSV read back equal the CSV the
+recorder wrote, with the full metadata inside; the zip; envelopes; bad ids and columns."""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from recorded_runs import SCHEMA, RunSpec, make_app, make_recorder, record_run, serve
+
+from server.exports import EVENTS_TOPIC, SAMPLES_TOPIC, write_export
+
+GAIN_ROW = 600  # row index of the recorded live gain change
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("runs")
+    rec = make_recorder(path)
+    record_run(rec, RunSpec(kp=1.5, kd=0.6, gain_change_at=GAIN_ROW))
+    record_run(rec, RunSpec(kp=3.0, kd=0.8), operator="bob")
+    return path
+
+
+@pytest.fixture(scope="module")
+def http(data_dir: Path) -> Iterator[httpx.Client]:
+    with (
+        serve(make_app(make_recorder(data_dir))) as url,
+        httpx.Client(base_url=url, timeout=60.0) as client,
+    ):
+        yield client
+
+
+def csv_of(data_dir: Path, run_id: int) -> tuple[list[str], np.ndarray]:
+    """The recorder's CSV read independently: header cells and the rows."""
+    path = data_dir / f"run-{run_id:06d}" / "samples.csv"
+    header = path.read_text().splitlines()[0].split(",")
+    return header, np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+
+
+def meta_of(data_dir: Path, run_id: int) -> dict:
+    return json.loads((data_dir / f"run-{run_id:06d}" / "meta.json").read_text())
+
+
+def read_mcap(data: bytes) -> dict:
+    from mcap.reader import make_reader
+
+    reader = make_reader(io.BytesIO(data))
+    out: dict = {"samples": [], "events": [], "schemas": {}, "channels": {}}
+    for schema, channel, message in reader.iter_messages():
+        out["schemas"][channel.topic] = schema
+        out["channels"][channel.topic] = channel
+        assert channel.topic in (SAMPLES_TOPIC, EVENTS_TOPIC), channel.topic
+        out["samples" if channel.topic == SAMPLES_TOPIC else "events"].append(message)
+    reader = make_reader(io.BytesIO(data))
+    out["metadata"] = {m.name: m.metadata for m in reader.iter_metadata()}
+    reader = make_reader(io.BytesIO(data))
+    out["attachments"] = {a.name: a for a in reader.iter_attachments()}
+    return out
+
+
+def test_mcap_samples_equal_csv_and_hold_the_metadata(http: httpx.Client, data_dir: Path) -> None:
+    r = http.get("/api/runs/1/data.mcap")
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "application/x-mcap"
+    assert 'filename="run-000001.mcap"' in r.headers["content-disposition"]
+    mc = read_mcap(r.content)
+    header, rows = csv_of(data_dir, 1)
+    names = SCHEMA.names
+    assert header == [f"{c.name} [{c.unit}]" for c in SCHEMA.columns]
+    # Every sample, bit for bit: both are the recorder's shortest-repr floats.
+    got = np.array([[json.loads(m.data)[n] for n in names] for m in mc["samples"]])
+    np.testing.assert_array_equal(got, rows)
+    # Tools read JSON messages with a JSON Schema; units ride in the schema.
+    schema = mc["schemas"][SAMPLES_TOPIC]
+    assert schema.encoding == "jsonschema"
+    assert mc["channels"][SAMPLES_TOPIC].message_encoding == "json"
+    props = json.loads(schema.data)["properties"]
+    assert list(props) == list(names)
+    assert {n: p["unit"] for n, p in props.items()} == {c.name: c.unit for c in SCHEMA.columns}
+    assert props["hub_angle"]["description"].endswith("[rad]")
+    # log time = the run's wall-clock start + the loop time since its first row.
+    meta = meta_of(data_dir, 1)
+    t = rows[:, SCHEMA.index["t"]]
+    log_s = np.array([m.log_time for m in mc["samples"]]) * 1e-9
+    np.testing.assert_allclose(log_s, meta["started_at"] + (t - t[0]), atol=2e-6)  # µs: float64
+    # Events: the gain change where it took effect, and both supervisor transitions.
+    events = [json.loads(m.data) for m in mc["events"]]
+    assert [e["kind"] for e in events] == ["transition", "gains", "transition"]
+    gains = events[1]
+    assert gains["t_s"] == pytest.approx(t[GAIN_ROW] - t[0], abs=1e-12)
+    assert gains["detail"]["gains"] == {"kp": 3.0, "kd": 0.6}
+    assert [(e["detail"]["from"], e["detail"]["to"]) for e in (events[0], events[2])] == [
+        ("IDLE", "RUNNING"), ("RUNNING", "IDLE"),
+    ]  # fmt: skip
+    # Metadata records: controller, reference, rig, operator, gains over time, cycle stats.
+    md = mc["metadata"]
+    assert md["flexlab.controller"] == {"name": "joint_pd", "gains.kp": "1.5", "gains.kd": "0.6"}
+    assert md["flexlab.reference"]["kind"] == "step"
+    assert md["flexlab.model"]["params.name"] == "paper rig"
+    assert md["flexlab.run"]["operator"] == "alice"
+    assert md["flexlab.gain_history"]["1.gains.kp"] == "3.0"
+    assert md["flexlab.cycle_statistics"]["n_samples"] == str(rows.shape[0])
+    assert md["flexlab.units"]["tip_deflection"] == "m"
+    assert "0.from" in md["flexlab.transitions"]
+    attached = json.loads(mc["attachments"]["meta.json"].data)
+    assert attached["run"]["controller"] == meta["controller"]
+    assert attached["run"]["events"] == meta["events"]
+
+
+def test_mat_columns_equal_csv_and_meta_struct(http: httpx.Client, data_dir: Path) -> None:
+    from scipy.io import loadmat
+
+    r = http.get("/api/runs/1/data.mat")
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "application/x-matlab-data"
+    assert 'filename="run-000001.mat"' in r.headers["content-disposition"]
+    mat = loadmat(io.BytesIO(r.content), simplify_cells=True)
+    _, rows = csv_of(data_dir, 1)
+    for k, name in enumerate(SCHEMA.names):
+        np.testing.assert_array_equal(mat[name], rows[:, k], err_msg=name)
+    assert mat["units"]["hub_angle"] == "rad" and mat["units"]["strain_0"] == "1"
+    meta = mat["meta"]
+    assert meta["run"]["controller"]["name"] == "joint_pd"
+    assert meta["run"]["controller"]["gains"]["kp"] == 1.5
+    assert meta["run"]["operator"] == "alice"
+    assert meta["run"]["model"]["params"]["name"] == "paper rig"
+    history = meta["gain_history"]
+    assert [h["gains"]["kp"] for h in history] == [1.5, 3.0]
+    assert [e["kind"] for e in meta["timeline"]] == ["transition", "gains", "transition"]
+    assert meta["cycle_statistics"]["n_samples"] == rows.shape[0]
+
+
+def test_csv_export_has_units_and_the_recorded_rows(data_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "r2.csv"
+    written = write_export(data_dir / "run-000002", "csv", out)
+    assert written == [out, tmp_path / "r2.meta.json"]
+    text = out.read_text()
+    recorded = (data_dir / "run-000002" / "samples.csv").read_text()
+    head, _, body = text.partition("\n")
+    assert head.split(",")[:3] == ["t [s]", "hub_angle [rad]", "hub_rate [rad/s]"]
+    assert body == recorded.partition("\n")[2]  # the rows' text unchanged
+    side = json.loads((tmp_path / "r2.meta.json").read_text())
+    assert side["run"]["operator"] == "bob" and side["units"]["torque"] == "N m"
+
+
+@pytest.mark.parametrize("fmt", ["csv", "mcap", "mat"])
+def test_zip_of_runs(http: httpx.Client, data_dir: Path, fmt: str) -> None:
+    r = http.get("/api/runs/export.zip", params={"ids": "2,1", "format": fmt})
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "application/zip"
+    assert f'filename="runs-2-1-{fmt}.zip"' in r.headers["content-disposition"]
+    zf = zipfile.ZipFile(io.BytesIO(r.content))
+    assert zf.testzip() is None
+    assert sorted(zf.namelist()) == sorted(
+        [f"run-00000{i}/{n}" for i in (1, 2) for n in ("meta.json", f"run-00000{i}.{fmt}")]
+        + ["index.json"]
+    )
+    assert [e["run_id"] for e in json.loads(zf.read("index.json"))["runs"]] == [2, 1]
+    _, rows = csv_of(data_dir, 2)
+    inner = zf.read(f"run-000002/run-000002.{fmt}")
+    if fmt == "csv":
+        got = np.loadtxt(io.StringIO(inner.decode()), delimiter=",", skiprows=1)
+    elif fmt == "mcap":
+        got = np.array([[json.loads(m.data)[n] for n in SCHEMA.names]
+                        for m in read_mcap(inner)["samples"]])  # fmt: skip
+    else:
+        from scipy.io import loadmat
+
+        mat = loadmat(io.BytesIO(inner), simplify_cells=True)
+        got = np.column_stack([mat[n] for n in SCHEMA.names])
+    np.testing.assert_array_equal(got, rows)
+    assert json.loads(zf.read("run-000002/meta.json"))["run"]["operator"] == "bob"
+
+
+@pytest.mark.parametrize(
+    ("path", "status", "needle"),
+    [
+        ("/api/runs/export.zip?ids=1,99", 404, "no run 99"),
+        ("/api/runs/export.zip?ids=1,x", 422, "ids"),
+        ("/api/runs/export.zip?ids=", 422, "ids"),
+        ("/api/runs/export.zip?ids=1&format=xls", 422, "format"),
+        ("/api/runs/99/data.mcap", 404, "no run 99"),
+        ("/api/runs/99/data.mat", 404, "no run 99"),
+        ("/api/runs/0/data.mcap", 422, "run_id"),
+        ("/api/runs/1/envelope?columns=hub_angle,nope", 422, "nope"),
+        ("/api/runs/1/envelope?t0=1&t1=0.5", 422, "t1"),
+        ("/api/runs/1/envelope?t0=nan", 422, "t0"),
+        ("/api/runs/1/envelope?px=0", 422, "px"),
+    ],
+)
+def test_bad_requests_name_the_field(
+    http: httpx.Client, path: str, status: int, needle: str
+) -> None:
+    r = http.get(path)
+    assert r.status_code == status, r.text
+    body = r.json()
+    assert needle in body["message"] or needle == body["field"], body
+
+
+def test_envelope_overview_is_min_max_per_pixel(http: httpx.Client, data_dir: Path) -> None:
+    px = 50
+    r = http.get("/api/runs/1/envelope", params={"columns": "tip_angle,torque", "px": px})
+    assert r.status_code == 200, r.text
+    env = r.json()
+    _, rows = csv_of(data_dir, 1)
+    t = rows[:, SCHEMA.index["t"]] - rows[0, SCHEMA.index["t"]]
+    assert env["decimated"] and env["n_rows"] == rows.shape[0]
+    assert env["units"] == {"t": "s", "tip_angle": "rad", "torque": "N m"}
+    # Independently: the rows whose time falls in each of px equal slices of the run.
+    width = t[-1] / px
+    pixel = np.minimum((t / width).astype(int), px - 1)
+    for name in ("tip_angle", "torque"):
+        v = rows[:, SCHEMA.index[name]]
+        lo = [v[pixel == k].min() for k in range(px) if np.any(pixel == k)]
+        hi = [v[pixel == k].max() for k in range(px) if np.any(pixel == k)]
+        assert env["columns"][name]["min"] == lo
+        assert env["columns"][name]["max"] == hi
+    firsts = [t[pixel == k][0] for k in range(px) if np.any(pixel == k)]
+    np.testing.assert_allclose(env["t"], firsts, rtol=0, atol=1e-12)
+
+
+def test_envelope_zoom_is_full_resolution(http: httpx.Client, data_dir: Path) -> None:
+    r = http.get("/api/runs/1/envelope", params={"columns": "hub_angle", "t0": 0.2, "t1": 0.3})
+    assert r.status_code == 200, r.text
+    env = r.json()
+    _, rows = csv_of(data_dir, 1)
+    t = rows[:, 0] - rows[0, 0]
+    inside = (t >= 0.2) & (t <= 0.3)
+    assert not env["decimated"] and env["n_rows"] == int(inside.sum())
+    assert env["columns"]["hub_angle"]["values"] == rows[inside, SCHEMA.index["hub_angle"]].tolist()
+    np.testing.assert_allclose(env["t"], t[inside], rtol=0, atol=1e-12)
