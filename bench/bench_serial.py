@@ -30,10 +30,13 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests" / "hw"))  # the emulator child-process handle
+
+from hw_testkit import EmulatorProcess  # noqa: E402
 
 from controlcore.loop import ControlLoop  # noqa: E402
 from controlcore.safety import Mode  # noqa: E402
-from hw.emulator import EMULATOR_RATES_HZ, EmulatorProcess  # noqa: E402
+from hw.emulator import EMULATOR_RATES_HZ  # noqa: E402
 from hw.serial_rig import SerialRig  # noqa: E402
 
 RESULTS = ROOT / "bench" / "RESULTS.md"

@@ -10,9 +10,8 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
-from hw_testkit import SERIAL_RATE_HZ, RigUnderTest
+from hw_testkit import SERIAL_RATE_HZ, EmulatorProcess, RigUnderTest
 
-from hw.emulator import EmulatorProcess
 from hw.serial_rig import SerialRig
 from hw.sim import SimRig
 

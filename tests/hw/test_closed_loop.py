@@ -9,12 +9,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hw_testkit import SERIAL_RATE_HZ, Timing, paced, realtime, wait_until
+from hw_testkit import (
+    SERIAL_RATE_HZ,
+    EmulatorProcess,
+    Timing,
+    paced,
+    realtime,
+    wait_until,
+)
 
 from controlcore.analysis import step_metrics
 from controlcore.loop import ControlLoop
 from controlcore.safety import Mode
-from hw.emulator import DeviceEmulator, EmulatorProcess
+from hw.emulator import DeviceEmulator
 from hw.serial_rig import SerialRig
 from hw.sim import SimRig
 

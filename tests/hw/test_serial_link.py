@@ -14,11 +14,17 @@ import tty
 from collections.abc import Callable
 
 import pytest
-from hw_testkit import SERIAL_RATE_HZ, Timing, paced, realtime, wait_until
+from hw_testkit import (
+    SERIAL_RATE_HZ,
+    EmulatorProcess,
+    Timing,
+    paced,
+    realtime,
+    wait_until,
+)
 
 from controlcore.signals import DeviceStatus
 from hw.base import BackendError, BackendState, DeviceLostError
-from hw.emulator import EmulatorProcess
 from hw.serial_rig import LINK_STAT_KEYS, SerialRig
 
 SLACK_S = 0.003  # [s] OS scheduling allowance on top of protocol bounds

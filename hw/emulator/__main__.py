@@ -1,0 +1,7 @@
+"""``python -m hw.emulator``: the same as ``flexlab emulator``."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())
