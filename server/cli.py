@@ -64,21 +64,23 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     from server.config import Settings
 
-    overrides: dict[str, Any] = {"host": args.host, "port": args.port, "backend": args.backend}
-    if args.data_dir:
-        overrides["data_dir"] = args.data_dir
-    if args.lecturer_token:
-        overrides["lecturer_token"] = args.lecturer_token
-    if args.device:
-        overrides["backend_options"] = {"port": args.device}
-    if args.no_viser:
-        overrides["viser"] = False
+    # Only the flags given: everything else comes from FLEXLAB_* or the Settings defaults.
+    given = {
+        "host": args.host,
+        "port": args.port,
+        "backend": args.backend,
+        "data_dir": args.data_dir,
+        "lecturer_token": args.lecturer_token,
+        "backend_options": {"port": args.device} if args.device else None,
+        "viser": False if args.no_viser else None,
+    }
     try:
-        settings = Settings(**overrides)
+        settings = Settings(**{k: v for k, v in given.items() if v is not None})
     except ValidationError as exc:
         first = exc.errors()[0]
-        field = ".".join(str(p) for p in first["loc"])
-        return _die(f"{field}: {first['msg']}")
+        field = ".".join(str(p) for p in first["loc"]) or "settings"
+        message = str(first["msg"]).removeprefix("Value error, ")
+        return _die(f"{field}: {message}")
     from server.main import run_server
 
     try:
@@ -294,11 +296,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("serve", help="start the console server (sim rig by default)")
-    p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8000, help="HTTP port (default 8000)")
-    p.add_argument("--backend", choices=["sim", "serial"], default="sim", help="rig backend")
+    # No defaults here: server.config.Settings holds them (and reads FLEXLAB_*).
+    p.add_argument("--host", help="bind address (FLEXLAB_HOST, default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="HTTP port (FLEXLAB_PORT, default 8000)")
+    p.add_argument("--backend", help="rig backend: sim or serial (FLEXLAB_BACKEND, default sim)")
     p.add_argument("--device", help="serial port of the DAQ (with --backend serial)")
-    p.add_argument("--data-dir", help="where runs are recorded (default data/runs)")
+    p.add_argument(
+        "--data-dir", help="where runs are recorded (FLEXLAB_DATA_DIR, default data/runs)"
+    )
     p.add_argument("--lecturer-token", help="token that can revoke leases (needed off loopback)")
     p.add_argument("--no-viser", action="store_true", help="do not start the 3D view")
 

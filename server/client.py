@@ -10,15 +10,17 @@
         for frame in lab.stream(decimate=10, max_frames=50):
             print(frame.first_sample, frame.column("hub_angle")[-1])
 
-Every endpoint has a typed method returning the response model of ``server.schemas`` (or named
-arrays). Errors raise :class:`LabClientError` carrying the status, the error ``code`` and the
+Every endpoint has a typed method returning a light response model (``server.client_models``)
+or named columns. The client needs only httpx (and pydantic): signals are numpy arrays when
+numpy is importable, lists of floats otherwise (``HAS_NUMPY``). Errors raise
+:class:`LabClientError` carrying the status, the error ``code`` and the
 offending ``field``.
 """
 
 from __future__ import annotations
 
-import io
 import json
+import math
 import threading
 import time
 from collections.abc import Iterator, Sequence
@@ -26,10 +28,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import httpx
-import numpy as np
-import numpy.typing as npt
 
-from .schemas import (
+from .client_models import (
     ControllerInfo,
     ControllerOut,
     HealthOut,
@@ -43,9 +43,34 @@ from .schemas import (
     StateOut,
 )
 
-__all__ = ["LabClient", "LabClientError", "RunData", "StreamFrame"]
+try:  # arrays when numpy is there; plain lists of floats otherwise
+    import numpy as _np
+except ImportError:
+    _np = None
 
-FloatArray = npt.NDArray[np.float64]
+__all__ = ["LabClient", "LabClientError", "RunData", "StreamFrame", "HAS_NUMPY"]
+
+#: Whether signals come back as numpy arrays (else lists: the client needs only httpx).
+HAS_NUMPY = _np is not None
+
+
+def _table(rows: list[list[float | None]], width: int) -> Any:
+    """Rows as an (n, width) float array (None → NaN), or the list itself without numpy."""
+    clean = [[math.nan if v is None else float(v) for v in r] for r in rows]
+    if _np is None:
+        return clean
+    return _np.array(clean, dtype=float).reshape(len(clean), width)
+
+
+def _column(samples: Any, k: int) -> Any:
+    if _np is not None and isinstance(samples, _np.ndarray):
+        return samples[:, k]
+    return [row[k] for row in samples]
+
+
+def _name(header_cell: str) -> str:
+    """``"hub_angle [rad]"`` → ``"hub_angle"`` (the CSV header carries units)."""
+    return header_cell.split(" [", 1)[0].strip()
 
 
 class LabClientError(RuntimeError):
@@ -62,17 +87,21 @@ class LabClientError(RuntimeError):
 
 @dataclass
 class RunData:
-    """A recorded run: its metadata and one array per column (SI units)."""
+    """A recorded run: its metadata and one column per field (SI units, ``units``).
+
+    ``samples`` is an (n, len(fields)) numpy array, or a list of rows without numpy.
+    """
 
     meta: dict[str, Any]
     fields: list[str]
-    samples: FloatArray  # (n, len(fields))
+    samples: Any
+    units: list[str] = field(default_factory=list)
 
-    def __getitem__(self, name: str) -> FloatArray:
-        return self.samples[:, self.fields.index(name)]
+    def __getitem__(self, name: str) -> Any:
+        return _column(self.samples, self.fields.index(name))
 
     @property
-    def t(self) -> FloatArray:
+    def t(self) -> Any:
         return self["t"]
 
     @property
@@ -88,32 +117,29 @@ class StreamFrame:
     first_sample: int
     decimate: int
     fields: list[str]
-    samples: FloatArray
+    samples: Any  # (n, len(fields)) array, or a list of rows without numpy
     received_at: float = field(default=0.0)  # [s] time.monotonic() on arrival
 
-    def column(self, name: str) -> FloatArray:
-        return self.samples[:, self.fields.index(name)]
+    def column(self, name: str) -> Any:
+        return _column(self.samples, self.fields.index(name))
 
     @property
-    def sample_seqs(self) -> npt.NDArray[np.int64]:
+    def sample_seqs(self) -> Any:
         """Loop sequence numbers of the rows."""
-        return self.first_sample + self.decimate * np.arange(self.samples.shape[0])
+        n = len(self.samples)
+        if _np is None:
+            return [self.first_sample + self.decimate * k for k in range(n)]
+        return self.first_sample + self.decimate * _np.arange(n)
 
     @classmethod
     def parse(cls, text: str | bytes, received_at: float | None = None) -> StreamFrame:
         d = json.loads(text)
-        rows = d["samples"]
-        try:
-            samples = np.array(rows, dtype=float)
-        except TypeError:  # a null (non-finite) value somewhere
-            samples = np.array([[np.nan if v is None else v for v in r] for r in rows], float)
-        samples = samples.reshape(len(rows), len(d["fields"]))
         return cls(
             d["seq"],
             d["first_sample"],
             d.get("decimate", 1),
             d["fields"],
-            samples,
+            _table(d["samples"], len(d["fields"])),
             time.monotonic() if received_at is None else received_at,
         )
 
@@ -278,11 +304,12 @@ class LabClient:
         return RunMeta.model_validate(self._call("GET", f"/api/runs/{run_id}"))
 
     def wait_for_run(self, run_id: int, *, timeout: float = 30.0) -> RunMeta:
-        """Poll until the run's recording is complete (metrics written)."""
+        """Poll until the run's recording is closed (metrics written): its status is then how
+        it ended (complete, stopped, faulted, estopped) or interrupted."""
         deadline = time.monotonic() + timeout
         while True:
             meta = self.run_info(run_id)
-            if meta.status in ("complete", "interrupted"):
+            if meta.status not in ("recording", "finishing"):
                 return meta
             if time.monotonic() > deadline:
                 raise TimeoutError(f"run {run_id} still {meta.status}")
@@ -293,12 +320,13 @@ class LabClient:
         meta = self.run_info(run_id).model_dump()
         text = self._call("GET", f"/api/runs/{run_id}/data.csv").decode()
         header, _, body = text.partition("\n")
-        names = header.strip().split(",")
-        if body.strip():
-            samples = np.loadtxt(io.StringIO(body), delimiter=",", ndmin=2)
-        else:
-            samples = np.empty((0, len(names)))
-        return RunData(meta, names, samples)
+        cells = header.strip().split(",")
+        names = [_name(c) for c in cells]
+        units = [c[len(n) :].strip(" []") for c, n in zip(cells, names, strict=True)]
+        rows = [[float(v) for v in line.split(",")] for line in body.splitlines() if line]
+        if rows and len(rows[-1]) != len(names):  # a half-written last line (still recording)
+            rows = rows[:-1]
+        return RunData(meta, names, _table(rows, len(names)), units)
 
     def run_step(
         self,

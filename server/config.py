@@ -5,16 +5,21 @@ Every field can be set from the environment (``FLEXLAB_PORT=8001``,
 Unsafe combinations are refused when the settings are built, i.e. before anything binds a
 socket: a non-loopback ``host`` needs a ``lecturer_token`` (someone must be able to revoke an
 operator lease in a shared room).
+
+This class is the one definition of every default: ``flexlab serve`` passes only the flags
+given on its command line, so the precedence is flag > environment > default.
 """
 
 from __future__ import annotations
 
 import ipaddress
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import Field, SecretStr, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field, SecretStr, ValidationInfo, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+import hw
 
 __all__ = ["Settings", "is_loopback"]
 
@@ -38,12 +43,32 @@ class Settings(BaseSettings):
 
     host: str = Field("127.0.0.1", description="Address uvicorn binds to.")
     port: int = Field(8000, ge=0, le=65535, description="HTTP port (0: any free port).")
-    backend: Literal["sim", "serial"] = Field("sim", description="Which rig backend to drive.")
+    backend: str = Field("sim", description="Which rig backend to drive (hw.backend_kinds()).")
     backend_options: dict[str, Any] = Field(
         default_factory=dict,
         description="Keyword options for hw.make_backend (JSON in the environment).",
     )
     data_dir: Path = Field(Path("data/runs"), description="Where runs are recorded.")
+    data_max_bytes: int | None = Field(
+        None,
+        ge=0,
+        description="[B] disk budget of the data directory: a run whose recording could take "
+        "it over the budget is refused (422, field duration_s). None: no budget beyond the "
+        "free disk space.",
+    )
+    run_max_s: float = Field(
+        600.0,
+        gt=0.0,
+        le=86_400.0,
+        description="[s] longest run accepted; a run started without a duration stops by "
+        "itself after this long.",
+    )
+    allowed_hosts: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="Extra names the Host header may carry (comma-separated in the "
+        "environment; '*.example.org' allowed). Always accepted: IP literals, localhost, this "
+        "machine's name and the bound host.",
+    )
     lecturer_token: SecretStr | None = Field(
         None, description="Token that may revoke any operator lease (required off loopback)."
     )
@@ -125,17 +150,38 @@ class Settings(BaseSettings):
             raise ValueError("must not be empty")
         return v.strip()
 
-    @model_validator(mode="after")
-    def _refuse_open_host_without_lecturer(self) -> Settings:
-        token = self.lecturer_token.get_secret_value() if self.lecturer_token else ""
-        if not is_loopback(self.host) and not token:
+    @field_validator("backend")
+    @classmethod
+    def _known_backend(cls, v: str) -> str:
+        kinds = hw.backend_kinds()
+        if v not in kinds:
+            raise ValueError(f"unknown backend {v!r}; choose from {', '.join(kinds)}")
+        return v
+
+    @field_validator("allowed_hosts", mode="before")
+    @classmethod
+    def _split_hosts(cls, v: Any) -> Any:
+        if isinstance(v, str):
+            return [h.strip().lower() for h in v.split(",") if h.strip()]
+        return v
+
+    # A field validator (not a model validator), so the error names the field; ``host`` is
+    # declared before it, so it is in ``info.data``.
+    @field_validator("lecturer_token")
+    @classmethod
+    def _lecturer_needed_off_loopback(
+        cls, v: SecretStr | None, info: ValidationInfo
+    ) -> SecretStr | None:
+        token = v.get_secret_value() if v is not None else ""
+        host = info.data.get("host", "127.0.0.1")
+        if not is_loopback(host) and not token:
             raise ValueError(
-                f"host {self.host!r} is not a loopback address: set FLEXLAB_LECTURER_TOKEN "
-                "so a lecturer can revoke the operator lease"
+                f"host {host!r} is not a loopback address: set FLEXLAB_LECTURER_TOKEN "
+                "(or --lecturer-token) so a lecturer can revoke the operator lease"
             )
         if token and len(token) < 8:
-            raise ValueError("lecturer_token must be at least 8 characters")
-        return self
+            raise ValueError("must be at least 8 characters")
+        return v
 
     def resolved_web_dir(self) -> Path:
         """The static console directory (may not exist)."""

@@ -137,6 +137,12 @@ def install_error_handlers(app: FastAPI, *, union_tags: Iterable[str] = ()) -> N
 
     @app.exception_handler(LoopCommandError)
     async def _loop_error(request: Request, exc: LoopCommandError) -> JSONResponse:
+        if not request.app.state.lab.status.alive:  # the loop died under the command
+            return JSONResponse(
+                error_body("loop_down", f"the control loop is down: {exc.message}"),
+                status_code=503,
+                headers={"Retry-After": "1"},
+            )
         status = _LOOP_STATUS.get(exc.code, 409)
         return JSONResponse(error_body(exc.code, exc.message, exc.field), status_code=status)
 

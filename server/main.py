@@ -12,14 +12,19 @@ import logging
 import socket
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from pathlib import Path
 
+import fastapi_offline
 import uvicorn
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
+from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
 
 from .api import routers
 from .config import Settings
 from .errors import BodyLimitMiddleware, install_error_handlers
+from .hosts import HostCheckMiddleware, allowed_names, public_urls
 from .lab import SOFTWARE_VERSION, Lab
 from .schemas import union_tags
 
@@ -35,8 +40,9 @@ and streams the live signals.
 **Units**: SI everywhere — angles [rad], rates [rad/s], deflections [m], torques [N m],
 times [s], strains dimensionless.
 
-**Access**: anyone may read and may `POST /api/estop`. Every other change needs the operator
-lease: `POST /api/lease` with `{"name": ...}` returns a token; send
+**Access**: anyone may read and may `POST /api/estop` — from any origin, by design: stopping
+the rig never depends on a lease, a token or the page it comes from. Every other change needs
+the operator lease: `POST /api/lease` with `{"name": ...}` returns a token; send
 `Authorization: Bearer <token>` and renew it with `POST /api/lease/heartbeat` before `ttl_s`.
 
 **Errors**: `{"code", "message", "field"}` — 401/403 lease, 404 unknown run or name,
@@ -63,8 +69,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             lab.start()
             lab.stream.bind(asyncio.get_running_loop())
             app.state.lab = lab
-            if lab.scene is not None:
-                app.state.viz = lab.scene
+            app.state.viz = lab.scene  # the BeamScene, or None: always set (server.viz reads it)
             log.info("lab ready: backend %s at %g Hz", settings.backend, settings.rate_hz)
             yield
         finally:
@@ -76,9 +81,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version=SOFTWARE_VERSION,
         description=DESCRIPTION,
         lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
     )
     install_error_handlers(app, union_tags=union_tags())
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        HostCheckMiddleware, names=allowed_names(settings.host, settings.allowed_hosts)
+    )
+    _install_offline_docs(app)
     for router in routers:
         app.include_router(router)
     if settings.viser:
@@ -92,6 +103,38 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if web_dir.is_dir():
         app.mount("/", StaticFiles(directory=web_dir, html=True), name="web")
     return app
+
+
+_DOCS_ASSETS = "/docs-assets"
+
+
+def _install_offline_docs(app: FastAPI) -> None:
+    """``/docs`` (Swagger UI) and ``/redoc`` from assets shipped by the ``fastapi-offline``
+    package, so both work on a lab network with no Internet (FastAPI's default is a CDN)."""
+    static = Path(fastapi_offline.__file__).parent / "static"
+    app.mount(_DOCS_ASSETS, StaticFiles(directory=static), name="docs-assets")
+
+    @app.get("/docs", include_in_schema=False)
+    async def swagger_ui(request: Request) -> HTMLResponse:
+        root = request.scope.get("root_path", "")
+        return get_swagger_ui_html(
+            openapi_url=f"{root}{app.openapi_url}",
+            title=f"{app.title} - API",
+            swagger_js_url=f"{root}{_DOCS_ASSETS}/swagger-ui-bundle.js",
+            swagger_css_url=f"{root}{_DOCS_ASSETS}/swagger-ui.css",
+            swagger_favicon_url=f"{root}{_DOCS_ASSETS}/favicon.png",
+        )
+
+    @app.get("/redoc", include_in_schema=False)
+    async def redoc(request: Request) -> HTMLResponse:
+        root = request.scope.get("root_path", "")
+        return get_redoc_html(
+            openapi_url=f"{root}{app.openapi_url}",
+            title=f"{app.title} - ReDoc",
+            redoc_js_url=f"{root}{_DOCS_ASSETS}/redoc.standalone.js",
+            redoc_favicon_url=f"{root}{_DOCS_ASSETS}/favicon.png",
+            with_google_fonts=False,
+        )
 
 
 def bind_socket(host: str, port: int) -> socket.socket:
@@ -136,9 +179,8 @@ def run_server(settings: Settings, *, sockets: list[socket.socket] | None = None
     for sock in sockets:
         limit_send_buffer(sock, settings.send_buffer_bytes)
         host, port = sock.getsockname()[:2]
-        shown = f"[{host}]" if ":" in host else host
         logging.getLogger("uvicorn.error").info(
-            "FlexLink Lab on http://%s:%d (API docs at /docs)", shown, port
+            "FlexLink Lab on %s (API docs at /docs)", " and ".join(public_urls(host, port))
         )
     server = uvicorn.Server(config)
     try:

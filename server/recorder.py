@@ -1,20 +1,32 @@
 """Runs to disk, as they happen: one directory per run under the data directory.
 
-    <data_dir>/run-000042/samples.csv   header = the sample layout's column names, one row per
-                                        loop cycle from the run's start to its stop (inclusive
-                                        of the first cycle after it: the row that shows why)
-    <data_dir>/run-000042/meta.json     controller, gains (and live changes), reference, model
-                                        parameters, backend, software version, timing, faults,
-                                        metrics
+    <data_dir>/run-000042/samples.csv   header: ``name [unit]`` per column of the sample schema
+                                        (units SI; ``[1]`` = dimensionless: strain is m/m, so
+                                        1e-6 is 1 µε); one row per loop cycle from the run's
+                                        start to its stop (inclusive of the first cycle after
+                                        it: the row that shows why); ``t`` starts at 0
+    <data_dir>/run-000042/meta.json     controller, gains (and live changes), reference, model,
+                                        backend, schema, software version, timing, faults,
+                                        counters, metrics
 
-Rows are appended and flushed each time the lab's pump hands them over, so a crash loses at
-most the last fraction of a second; ``meta.json`` is written when the run starts
-(``status: "recording"``) and replaced atomically when it ends (``"complete"``). A run found
-still ``"recording"`` when the server starts again is marked ``"interrupted"`` with the rows
-that reached the disk. Run ids keep counting across restarts.
+The files are opened (:meth:`RunRecorder.open`) *before* the loop starts the run, so a data
+directory that cannot take a run refuses it while the rig is still idle. Rows are appended and
+flushed each time the lab's pump hands them over; the first write error ends the recording
+(:class:`RecordingFailed`, raised once), so rows are never written twice. ``meta.json`` is
+written when the run opens (``status: "recording"``) and replaced atomically when it ends
+(``"finishing"`` while the metrics are computed, then its end state: ``"complete"``,
+``"stopped"``, ``"faulted"`` or ``"estopped"``). Runs a
+previous process left ``recording`` or ``finishing``, or whose metadata cannot be read, are
+marked ``"interrupted"`` when the server starts again (listed, never hidden). Run ids keep
+counting across restarts.
+
+Counters in every closed run (the Runs panel shows them): ``cycles_executed`` (loop cycles the
+run spanned, by sequence number), ``cycles_skipped`` (deadlines the loop skipped after
+overruns, from ``t``), ``rows_recorded`` (rows in the CSV) and ``samples_lost`` (executed but
+not recorded: overwritten in the ring before the pump read them, or after a write failure).
 
 Numbers are written with Python's shortest round-trip ``repr``, so a CSV value parses back to
-exactly the float the loop produced (and that the stream sent).
+exactly the float the loop produced (and that the stream sent, less the run's ``t0_s``).
 """
 
 from __future__ import annotations
@@ -24,25 +36,64 @@ import logging
 import math
 import os
 import re
+import shutil
 import threading
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, BinaryIO
 
 import numpy as np
 
-__all__ = ["RunRecorder", "RunNotFound", "run_metrics", "load_csv", "json_safe"]
+__all__ = [
+    "RunRecorder",
+    "RunNotFound",
+    "RecordingFailed",
+    "load_csv",
+    "json_safe",
+    "run_dir_name",
+    "csv_filename",
+    "column_name",
+    "RUN_STATUSES",
+    "END_STATES",
+]
 
 log = logging.getLogger("flexlab.recorder")
 
 _RUN_DIR = re.compile(r"^run-(\d{6,})$")
 META = "meta.json"
 SAMPLES = "samples.csv"
+#: How a closed run ended: its duration elapsed, the operator stopped it (or a new run or the
+#: shutdown did), a fault (supervisor, loop died, recording failed), an e-stop.
+END_STATES = ("complete", "stopped", "faulted", "estopped")
+#: recording → finishing → an end state; interrupted when the server died mid-way.
+RUN_STATUSES = ("recording", "finishing", *END_STATES, "interrupted")
+#: Bytes one CSV row takes at most (25 columns of shortest-repr floats), for the disk budget.
+ROW_BYTES_MAX = 600
+
+
+def run_dir_name(run_id: int) -> str:
+    """The folder of a run under the data directory (the one definition of the naming)."""
+    return f"run-{run_id:06d}"
+
+
+def csv_filename(run_id: int) -> str:
+    """The file name a run's CSV is served (and should be saved) as."""
+    return f"{run_dir_name(run_id)}.csv"
+
+
+def column_name(header_cell: str) -> str:
+    """``"hub_angle [rad]"`` → ``"hub_angle"`` (a plain name passes through)."""
+    return header_cell.split(" [", 1)[0].strip()
 
 
 class RunNotFound(KeyError):
     """No run with that id on disk."""
+
+
+class RecordingFailed(OSError):
+    """Writing the active run failed (disk full, read-only...); the recording has stopped."""
 
 
 def json_safe(value: Any) -> Any:
@@ -62,82 +113,26 @@ def json_safe(value: Any) -> Any:
 
 
 def load_csv(path: Path) -> tuple[list[str], np.ndarray]:
-    """Header and rows of a samples CSV (an empty file gives a (0, n) array)."""
+    """Column names (units stripped) and rows of a samples CSV (empty: a (0, n) array)."""
     with open(path, encoding="utf-8") as f:
-        header = f.readline().strip().split(",")
+        header = [column_name(c) for c in f.readline().strip().split(",")]
         text = f.read()
-    if not text.strip():
-        return header, np.empty((0, len(header)))
     lines = text.splitlines()
     if lines and lines[-1].count(",") != len(header) - 1:  # a half-written last line
         lines = lines[:-1]
     if not lines:
         return header, np.empty((0, len(header)))
-    data = np.loadtxt(lines, delimiter=",", ndmin=2)
-    return header, data
+    return header, np.loadtxt(lines, delimiter=",", ndmin=2)
 
 
-def run_metrics(
-    fields: Sequence[str], data: np.ndarray, reference: dict[str, Any]
-) -> dict[str, Any]:
-    """Metrics of a recorded run (via ``controlcore.analysis`` when it is there).
-
-    Always: sample count, duration, peak torque, peak tip deflection, RMS tracking error of the
-    hub angle, loop timing over the run. Step references add the step metrics of the hub and
-    tip angles; sine/square references add tracking metrics at the reference frequency.
-    """
-    idx = {name: k for k, name in enumerate(fields)}
-    out: dict[str, Any] = {"n_samples": int(data.shape[0])}
-    if data.shape[0] < 2:
-        return out
-    running = data[:, idx["mode"]] == 1 if "mode" in idx else np.ones(data.shape[0], bool)
-    if running.sum() >= 2:
-        data = data[running]
-    col = {name: data[:, k] for name, k in idx.items()}
-    t = col["t"] - col["t"][0]
-    out["duration_s"] = float(t[-1] + (t[1] - t[0]))
-    out["peak_torque_nm"] = float(np.max(np.abs(col["torque"])))
-    out["peak_tip_deflection_m"] = float(np.max(np.abs(col["tip_deflection"])))
-    err = col["reference"] - col["hub_angle"]
-    out["rms_tracking_error_rad"] = float(np.sqrt(np.mean(err**2)))
-    out["final_hub_angle_rad"] = float(col["hub_angle"][-1])
-    out["final_tip_angle_rad"] = float(col["tip_angle"][-1])
-    if "period_error" in col:
-        pe = np.abs(col["period_error"])
-        out["timing"] = {
-            "period_error_p50_s": float(np.percentile(pe, 50)),
-            "period_error_p99_s": float(np.percentile(pe, 99)),
-            "period_error_max_s": float(pe.max()),
-            "exec_time_p50_s": float(np.percentile(col["exec_time"], 50)),
-            "exec_time_p99_s": float(np.percentile(col["exec_time"], 99)),
-        }
-    try:
-        from controlcore import analysis
-    except ImportError:  # pragma: no cover - analysis ships with controlcore
-        return json_safe(out)
-    kind = reference.get("kind")
-    try:
-        if kind == "step":
-            target = float(reference.get("offset", 0.0)) + float(reference["amplitude"])
-            start = float(reference.get("start", 0.0))
-            initial = float(reference.get("offset", 0.0))
-            if target != initial:
-                for name in ("hub_angle", "tip_angle"):
-                    m = analysis.step_metrics(
-                        t, col[name], target, initial=initial, t_step=start,
-                        torque=col["torque"], tip_deflection=col["tip_deflection"],
-                    )  # fmt: skip
-                    out[f"step_{name}"] = m.to_dict()
-        elif kind in ("sine", "square") and "frequency_hz" in reference:
-            start = float(reference.get("start", 0.0))
-            m = analysis.tracking_metrics(
-                t, col["reference"], col["hub_angle"],
-                frequency_hz=float(reference["frequency_hz"]), t_from=start,
-            )  # fmt: skip
-            out["tracking_hub_angle"] = m.to_dict()
-    except (ValueError, KeyError, TypeError, FloatingPointError) as exc:
-        out["metrics_error"] = str(exc)
-    return json_safe(out)
+def _write_all(f: BinaryIO, data: bytes) -> None:
+    """Write every byte to an unbuffered file (a raw write may take only part)."""
+    view = memoryview(data)
+    while view:
+        n = f.write(view)
+        if not n:
+            raise OSError("write made no progress")
+        view = view[n:]
 
 
 def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
@@ -149,30 +144,51 @@ def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
+@dataclass
 class _Active:
     """The run being written."""
 
-    def __init__(self, run_id: int, path: Path, meta: dict[str, Any], csv: TextIO) -> None:
-        self.run_id = run_id
-        self.path = path
-        self.meta = meta
-        self.csv = csv
-        self.n_rows = 0
-        self.next_seq = int(meta["start_seq"])
-        self.lost = 0
+    run_id: int
+    path: Path
+    meta: dict[str, Any]
+    csv: BinaryIO  # unbuffered: what write() returned is on the file, nothing is pending
+    good_bytes: int = 0  # the file's length after the last complete write
+    next_seq: int | None = None  # None until the loop started the run
+    rows: int = 0
+    lost: int = 0
+    t0: float | None = None
+    t_last: float | None = None
+    failed: str | None = None
 
 
 class RunRecorder:
-    """Writes runs under ``data_dir`` and answers questions about stored runs. Thread-safe."""
+    """Writes runs under ``data_dir`` and answers questions about stored runs. Thread-safe.
 
-    def __init__(self, data_dir: Path, fields: Sequence[str]) -> None:
+    ``columns``: (name, unit) of each sample column, in row order; ``schema``: the sample
+    schema's JSON, stored in every run's metadata.
+    """
+
+    def __init__(
+        self,
+        data_dir: Path,
+        columns: Sequence[tuple[str, str]],
+        *,
+        schema: dict[str, Any] | None = None,
+        rate_hz: float = 1000.0,
+    ) -> None:
         self.data_dir = Path(data_dir)
         self.data_dir.mkdir(parents=True, exist_ok=True)
-        self.fields = list(fields)
+        self.fields = [name for name, _ in columns]
+        self._header = ",".join(f"{name} [{unit}]" for name, unit in columns) + "\n"
+        self._t_col = self.fields.index("t")
+        self.schema = schema
+        self.rate_hz = float(rate_hz)
         self._lock = threading.RLock()
         self._active: _Active | None = None
-        self._next_id = 1 + max(self._ids(), default=0)
         self._finishers: list[threading.Thread] = []
+        # Metadata that could not be written (disk full): served from memory until restart.
+        self._unsaved: dict[int, dict[str, Any]] = {}
+        self._next_id = 1 + max(self._ids(), default=0)
         self._recover()
 
     # --- stored runs ---------------------------------------------------------------------
@@ -185,26 +201,44 @@ class RunRecorder:
         return sorted(ids)
 
     def _dir(self, run_id: int) -> Path:
-        return self.data_dir / f"run-{run_id:06d}"
+        return self.data_dir / run_dir_name(run_id)
+
+    def _save(self, run_id: int, meta: dict[str, Any]) -> None:
+        """Write a run's metadata; if the disk refuses, keep it in memory (and say so)."""
+        try:
+            _write_json_atomic(self._dir(run_id) / META, meta)
+        except OSError as exc:
+            if run_id not in self._unsaved:
+                log.error("run %s: metadata not written: %s", run_id, exc)
+            self._unsaved[run_id] = {**meta, "meta_write_error": str(exc)}
+        else:
+            self._unsaved.pop(run_id, None)
 
     def _recover(self) -> None:
-        """Mark runs a previous process left half-written as interrupted."""
+        """Mark runs a previous process left unfinished (or unreadable) as interrupted."""
         for run_id in self._ids():
             path = self._dir(run_id)
             try:
                 meta = json.loads((path / META).read_text(encoding="utf-8"))
-            except (OSError, ValueError):
-                continue
-            if meta.get("status") != "recording":
+                if not isinstance(meta, dict):
+                    raise ValueError("not a JSON object")
+            except (OSError, ValueError) as exc:
+                meta = {
+                    "id": run_id,
+                    "status": "recording",
+                    "started_at": path.stat().st_mtime,
+                    "end_reason": f"metadata unreadable ({type(exc).__name__})",
+                }
+            if meta.get("status") not in ("recording", "finishing"):
                 continue
             n = 0
             try:
-                with open(path / SAMPLES, encoding="utf-8") as f:
-                    n = max(0, sum(1 for _ in f) - 1)
-            except OSError:
+                n = load_csv(path / SAMPLES)[1].shape[0]
+            except (OSError, ValueError):
                 pass
-            meta.update(status="interrupted", n_samples=n, end_reason="server stopped")
-            _write_json_atomic(path / META, meta)
+            meta.setdefault("end_reason", "server stopped while recording")
+            meta.update(status="interrupted", n_samples=n, rows_recorded=n)
+            self._save(run_id, meta)
 
     def list_runs(self) -> list[dict[str, Any]]:
         """Metadata of every stored run, oldest first."""
@@ -221,16 +255,35 @@ class RunRecorder:
         with self._lock:
             active = self._active
             if active is not None and active.run_id == run_id:
-                return {**active.meta, "n_samples": active.n_rows}
+                return {**active.meta, "n_samples": active.rows, "rows_recorded": active.rows}
+            if run_id in self._unsaved:
+                return dict(self._unsaved[run_id])
         try:
-            return json.loads((self._dir(run_id) / META).read_text(encoding="utf-8"))
+            meta = json.loads((self._dir(run_id) / META).read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:
             raise RunNotFound(run_id) from exc
+        if not isinstance(meta, dict):
+            raise RunNotFound(run_id)
+        return meta
 
     def csv_path(self, run_id: int) -> Path:
         """The samples file of a run (may still be growing)."""
         self.get(run_id)
         return self._dir(run_id) / SAMPLES
+
+    def used_bytes(self) -> int:
+        """Bytes the stored runs take on disk."""
+        total = 0
+        for root, _, files in os.walk(self.data_dir):
+            for name in files:
+                try:
+                    total += os.path.getsize(os.path.join(root, name))
+                except OSError:
+                    pass
+        return total
+
+    def free_bytes(self) -> int:
+        return shutil.disk_usage(self.data_dir).free
 
     @property
     def last_id(self) -> int | None:
@@ -245,40 +298,78 @@ class RunRecorder:
 
     @property
     def active_next_seq(self) -> int | None:
+        """The next loop sequence number the active run wants (None: none, or not started)."""
         a = self._active
-        return a.next_seq if a is not None else None
+        return a.next_seq if a is not None and a.failed is None else None
+
+    @property
+    def active_error(self) -> str | None:
+        a = self._active
+        return a.failed if a is not None else None
 
     # --- recording -----------------------------------------------------------------------
-    def start(self, meta: dict[str, Any]) -> int:
-        """Open a new run; ``meta`` must hold ``start_seq``. Returns the run id."""
+    def open(self, meta: dict[str, Any]) -> int:
+        """Create the run's folder, CSV header and metadata; raises OSError if the disk
+        refuses (nothing is left behind then). Returns the run id."""
         with self._lock:
             if self._active is not None:
                 raise RuntimeError("a run is already being recorded")
             run_id = self._next_id
-            self._next_id += 1
             path = self._dir(run_id)
-            path.mkdir(parents=True, exist_ok=False)
             meta = {
                 "id": run_id,
                 "status": "recording",
                 "started_at": time.time(),
                 "ended_at": None,
                 "fields": self.fields,
+                "schema": self.schema,
+                "csv_filename": csv_filename(run_id),
                 "events": [],
                 **meta,
             }
-            csv = open(path / SAMPLES, "w", encoding="utf-8", newline="")  # noqa: SIM115
-            csv.write(",".join(self.fields) + "\n")
-            csv.flush()
-            _write_json_atomic(path / META, meta)
-            self._active = _Active(run_id, path, meta, csv)
+            try:
+                path.mkdir(parents=True, exist_ok=False)
+                csv = open(path / SAMPLES, "wb", buffering=0)  # noqa: SIM115
+                try:
+                    header = self._header.encode()
+                    _write_all(csv, header)
+                    os.fsync(csv.fileno())
+                    _write_json_atomic(path / META, meta)
+                except OSError:
+                    csv.close()
+                    raise
+            except OSError:
+                shutil.rmtree(path, ignore_errors=True)
+                raise
+            self._next_id += 1
+            self._active = _Active(run_id, path, meta, csv, good_bytes=len(header))
             return run_id
 
-    def append(self, rows: np.ndarray, first_seq: int) -> None:
-        """Add consecutive rows starting at loop sequence number ``first_seq``."""
+    def started(self, start_seq: int, **meta: Any) -> None:
+        """The loop started the open run at sequence number ``start_seq``."""
         with self._lock:
             a = self._active
-            if a is None or rows.shape[0] == 0:
+            if a is None:
+                return
+            a.next_seq = int(start_seq)
+            a.meta.update(start_seq=int(start_seq), **json_safe(meta))
+
+    def discard(self) -> None:
+        """Forget the open run the loop refused to start (its folder is removed)."""
+        with self._lock:
+            a, self._active = self._active, None
+        if a is not None:
+            a.csv.close()
+            shutil.rmtree(a.path, ignore_errors=True)
+
+    def append(self, rows: np.ndarray, first_seq: int) -> None:
+        """Add consecutive rows starting at loop sequence number ``first_seq``.
+
+        Raises :class:`RecordingFailed` on the first write error; later calls do nothing.
+        """
+        with self._lock:
+            a = self._active
+            if a is None or a.next_seq is None or a.failed is not None or rows.shape[0] == 0:
                 return
             if first_seq > a.next_seq:
                 a.lost += first_seq - a.next_seq
@@ -287,10 +378,29 @@ class RunRecorder:
                 first_seq = a.next_seq
                 if rows.shape[0] == 0:
                     return
-            a.csv.write("".join(",".join(map(repr, r)) + "\n" for r in rows.tolist()))
-            a.csv.flush()
-            a.n_rows += rows.shape[0]
+            if a.t0 is None:  # stored at once: an interrupted run keeps its time origin
+                a.t0 = float(rows[0, self._t_col])
+                a.meta["t0_s"] = a.t0
+                self._save(a.run_id, a.meta)
+            out = rows.copy()
+            out[:, self._t_col] -= a.t0
+            data = "".join(",".join(map(repr, r)) + "\n" for r in out.tolist()).encode()
+            # The cursor moves first: a failed write is never retried (no duplicate rows).
             a.next_seq = first_seq + rows.shape[0]
+            a.t_last = float(rows[-1, self._t_col])
+            try:
+                _write_all(a.csv, data)
+            except OSError as exc:
+                try:  # drop the part of the batch that made it: the file ends on a whole row
+                    os.ftruncate(a.csv.fileno(), a.good_bytes)
+                except OSError:
+                    pass
+                a.failed = f"recording stopped: {exc.strerror or exc}"
+                a.meta["recording_error"] = a.failed
+                log.error("run %s: %s", a.run_id, a.failed)
+                raise RecordingFailed(a.failed) from exc
+            a.good_bytes += len(data)
+            a.rows += rows.shape[0]
 
     def event(self, kind: str, **data: Any) -> None:
         """Note something that happened during the run (e.g. a live gain change)."""
@@ -304,27 +414,57 @@ class RunRecorder:
         self,
         final: dict[str, Any],
         *,
-        on_done: Callable[[int], None] | None = None,
+        end_state: str = "complete",
+        metrics: Callable[[list[str], np.ndarray, dict[str, Any]], dict[str, Any]] | None = None,
         wait: bool = False,
     ) -> int | None:
         """Close the run: the CSV now, the metadata (with metrics) in a short worker thread.
 
-        ``final`` is merged into the metadata (end_seq, reason, timing, transitions...).
+        ``final`` is merged into the metadata (end_seq, end_reason, timing, transitions...);
+        ``end_state``: the status the run gets once its metrics are written (one of
+        ``END_STATES``); a write failure makes it ``faulted``.
         """
+        if end_state not in END_STATES:
+            raise ValueError(f"end_state must be one of {END_STATES}")
         with self._lock:
             a = self._active
             if a is None:
                 return None
             self._active = None
-            a.csv.flush()
-            os.fsync(a.csv.fileno())
-            a.csv.close()
-            a.meta.update(final)
-            a.meta.update(ended_at=time.time(), n_samples=a.n_rows, lost_samples=a.lost)
-            a.meta["status"] = "finishing"
-            _write_json_atomic(a.path / META, a.meta)
+            try:
+                os.fsync(a.csv.fileno())
+            except OSError as exc:
+                a.failed = a.failed or f"recording stopped: {exc.strerror or exc}"
+            finally:
+                try:
+                    a.csv.close()
+                except OSError:
+                    pass
+            a.meta.update(json_safe(final))
+            executed = self._executed(a, final.get("end_seq"))
+            skipped = 0
+            if a.t0 is not None and a.t_last is not None:
+                spanned = round((a.t_last - a.t0) * self.rate_hz) + 1
+                skipped = max(0, spanned - (a.rows + a.lost))
+            a.meta.update(
+                ended_at=time.time(),
+                n_samples=a.rows,
+                lost_samples=executed - a.rows,
+                cycles_executed=executed,
+                cycles_skipped=skipped,
+                rows_recorded=a.rows,
+                samples_lost=executed - a.rows,
+                status="finishing",
+                final_status="faulted" if a.failed else end_state,
+            )
+            if a.failed:
+                a.meta["recording_error"] = a.failed
+            self._save(a.run_id, a.meta)
         worker = threading.Thread(
-            target=self._finalise, args=(a, on_done), name=f"flexlab-run-{a.run_id}", daemon=True
+            target=self._finalise,
+            args=(a, metrics),
+            name=f"flexlab-run-{a.run_id}",
+            daemon=True,
         )
         self._finishers = [t for t in self._finishers if t.is_alive()] + [worker]
         worker.start()
@@ -332,18 +472,32 @@ class RunRecorder:
             worker.join()
         return a.run_id
 
-    def _finalise(self, a: _Active, on_done: Callable[[int], None] | None) -> None:
-        try:
-            fields, data = load_csv(a.path / SAMPLES)
-            a.meta["metrics"] = run_metrics(fields, data, a.meta.get("reference") or {})
-        except Exception as exc:  # noqa: BLE001 - metrics are a bonus, the run is on disk
-            log.warning("metrics of run %s failed: %s", a.run_id, exc)
-            a.meta["metrics"] = {"error": f"{type(exc).__name__}: {exc}"}
-        a.meta["status"] = "complete"
+    @staticmethod
+    def _executed(a: _Active, end_seq: int | None) -> int:
+        """Loop cycles the run spanned: start_seq .. end_seq (the first row after it)."""
+        start = a.meta.get("start_seq")
+        if start is None:
+            return a.rows
+        if end_seq is not None:
+            return max(a.rows, int(end_seq) + 1 - int(start))
+        seen = (a.next_seq if a.next_seq is not None else int(start)) - int(start)
+        return max(a.rows + a.lost, seen)
+
+    def _finalise(
+        self,
+        a: _Active,
+        metrics: Callable[[list[str], np.ndarray, dict[str, Any]], dict[str, Any]] | None,
+    ) -> None:
+        if metrics is not None:
+            try:
+                fields, data = load_csv(a.path / SAMPLES)
+                a.meta["metrics"] = metrics(fields, data, a.meta.get("reference") or {})
+            except Exception as exc:  # noqa: BLE001 - metrics are a bonus, the run is on disk
+                log.warning("metrics of run %s failed: %s", a.run_id, exc)
+                a.meta["metrics"] = {"error": f"{type(exc).__name__}: {exc}"}
+        a.meta["status"] = a.meta.pop("final_status", "complete")
         with self._lock:
-            _write_json_atomic(a.path / META, a.meta)
-        if on_done is not None:
-            on_done(a.run_id)
+            self._save(a.run_id, a.meta)
 
     def join(self, timeout: float | None = 5.0) -> None:
         """Wait for metadata writers still finishing (at shutdown)."""

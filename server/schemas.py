@@ -11,18 +11,14 @@ Every float that comes in refuses NaN and ±inf (JSON has neither, but Python's 
 
 from __future__ import annotations
 
-import importlib
-import pkgutil
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
-import controlcore.controllers as _controllers_pkg
-from controlcore.controllers.base import controller_classes
-from controlcore.references import ReferenceSpec
+from controlcore.controllers import controller_classes
+from controlcore.references import REFERENCE_KINDS, ReferenceSpec
 
 __all__ = [
-    "load_controllers",
     "union_tags",
     "ErrorBody",
     "HealthOut",
@@ -38,6 +34,7 @@ __all__ = [
     "ModelUpdate",
     "ModelOut",
     "RunMeta",
+    "SampleSchemaOut",
     "SimulateRequest",
     "SimulateOut",
     "LeaseRequest",
@@ -46,23 +43,12 @@ __all__ = [
 ]
 
 
-def load_controllers() -> dict[str, type]:
-    """Import every module of ``controlcore.controllers`` so each law registers itself."""
-    for info in pkgutil.iter_modules(_controllers_pkg.__path__):
-        if not info.name.startswith("_"):
-            importlib.import_module(f"{_controllers_pkg.__name__}.{info.name}")
-    return controller_classes()
-
-
-_CONTROLLERS = load_controllers()
-_REFERENCE_KINDS = (
-    "step", "ramp", "trapezoid", "sine", "square", "chirp", "minimum_jerk", "sampled",
-)  # fmt: skip
+_CONTROLLERS = controller_classes()
 
 
 def union_tags() -> set[str]:
     """Tags of the discriminated unions (pydantic puts them in error locations)."""
-    return set(_CONTROLLERS) | set(_REFERENCE_KINDS)
+    return set(_CONTROLLERS) | set(REFERENCE_KINDS)
 
 
 class _In(BaseModel):
@@ -108,10 +94,16 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
 
 # --- health -----------------------------------------------------------------------------
 class HealthOut(_Out):
-    status: Literal["ok"] = "ok"
+    """The server answers; ``loop_alive`` and ``mode``/``reason`` say how its loop is."""
+
+    status: Literal["ok", "loop_down"] = Field(
+        "ok", description="ok, or loop_down when the control loop process is not running"
+    )
     version: str = Field(examples=["0.1.0"])
     backend: str = Field(examples=["sim"])
-    mode: str = Field(examples=["IDLE"])
+    mode: str = Field(examples=["IDLE"], description="IDLE, RUNNING, FAULT or ESTOP")
+    reason: str = Field("", description="why the mode was entered")
+    loop_alive: bool = True
     uptime_s: float = Field(description="[s] since the server started")
 
 
@@ -214,6 +206,11 @@ class StateOut(_Out):
 
     mode: str = Field(examples=["IDLE"], description="IDLE, RUNNING, FAULT or ESTOP")
     reason: str = Field("", description="why the mode was entered")
+    loop_alive: bool = Field(True, description="false: the loop is down (Reset restarts it)")
+    recording: dict[str, Any] = Field(
+        default_factory=dict,
+        description="run_id being recorded (or null) and error: why recording stopped, if it did",
+    )
     sample: dict[str, float | None] | None = Field(
         None,
         description="latest sample: t [s], hub_angle [rad], hub_rate [rad/s], tip_deflection "
@@ -236,6 +233,26 @@ class StateOut(_Out):
         description="sample_t [s] of the latest sample and the server's monotonic clock [s] "
         "read together (lets a client on the same host relate sample times to its clock)"
     )
+
+
+class SignalOut(_Out):
+    name: str = Field(examples=["hub_angle"])
+    unit: str = Field(examples=["rad"], description='SI unit; "1" = dimensionless')
+    kind: str = Field(
+        examples=["measured"], description="time, true, measured, estimate, command, status, timing"
+    )
+    description: str
+
+
+class SampleSchemaOut(_Out):
+    """The columns of a sample row, in order (``controlcore.signals.SampleSchema``)."""
+
+    columns: list[SignalOut]
+    width: int
+    n_gauges: int
+    n_modal: int
+    modes: list[str] = Field(examples=[["q_0", "q_1", "q_2"]])
+    strains: list[str] = Field(examples=[["strain_0", "strain_1", "strain_2"]])
 
 
 # --- model ------------------------------------------------------------------------------
@@ -292,10 +309,18 @@ class RunMeta(_Out):
     """A recorded run's metadata (more keys than listed: events, transitions, metrics...)."""
 
     id: int
-    status: str = Field(description="recording, finishing, complete or interrupted")
+    status: str = Field(
+        description="recording, finishing, then how it ended: complete (its duration "
+        "elapsed), stopped, faulted, estopped; interrupted (the server died meanwhile)"
+    )
     started_at: float = Field(description="[s] Unix time")
     ended_at: float | None = None
     n_samples: int | None = None
+    cycles_executed: int | None = Field(None, description="loop cycles the run spanned")
+    cycles_skipped: int | None = Field(None, description="deadlines skipped after overruns")
+    rows_recorded: int | None = Field(None, description="rows in the CSV")
+    samples_lost: int | None = Field(None, description="cycles executed but not recorded")
+    csv_filename: str | None = Field(None, description="the CSV's name: run-000042.csv")
     controller: dict[str, Any] | None = None
     reference: dict[str, Any] | None = None
     metrics: dict[str, Any] | None = None

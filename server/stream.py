@@ -12,6 +12,10 @@ Frame (one JSON text message)::
     {"seq": 17, "first_sample": 120345, "decimate": 1,
      "fields": ["t", "hub_angle", ...], "samples": [[0.120345, 0.0012, ...], ...]}
 
+When the control loop goes down every client is closed with code 1011 and the reason
+(``"control loop down: ..."``), and new clients are closed the same way until Reset brings
+it back; past ``stream_max_clients`` a client is closed with 1013 ``"too many clients"``.
+
 ``seq`` counts the frames made for this client (dropped ones included), so a jump in ``seq``
 is a frame lost to a slow connection; ``first_sample`` is the loop sequence number of the first
 row, and with ``decimate = N`` the rows are the samples whose sequence number is a multiple
@@ -72,6 +76,7 @@ class _Client:
     seq: int = 0
     sent: int = 0
     dropped: int = 0
+    close: tuple[int, str] | None = None  # (code, reason) to close with, set by the hub
 
 
 class StreamHub:
@@ -92,15 +97,13 @@ class StreamHub:
         self._lock = threading.Lock()
         self.frames_published = 0
         self.frames_dropped = 0
+        #: (code, reason) while the loop is down: clients are closed with it, new ones too.
+        self.down: tuple[int, str] | None = None
 
     # --- wiring --------------------------------------------------------------------------
     def bind(self, loop: asyncio.AbstractEventLoop) -> None:
         """The asyncio loop that serves the websockets (set in the app's lifespan)."""
         self._aio = loop
-
-    def set_fields(self, fields: Sequence[str]) -> None:
-        """Column names (changes only if the backend is replaced by one with other columns)."""
-        self._fields_json = json.dumps(list(fields))
 
     @property
     def n_clients(self) -> int:
@@ -144,13 +147,38 @@ class StreamHub:
             client.queue.append(f'{{"seq": {client.seq}{body}')
             client.wake.set()
 
+    def close_all_threadsafe(self, code: int, reason: str) -> None:
+        """Close every client with ``code``/``reason`` and refuse new ones the same way,
+        until :meth:`reopen` (any thread: the loop went down)."""
+        self.down = (code, reason)
+        aio = self._aio
+        if aio is None:
+            return
+        try:
+            aio.call_soon_threadsafe(self._close_clients, code, reason)
+        except RuntimeError:  # the event loop is closing
+            pass
+
+    def reopen(self) -> None:
+        """Accept clients again (the loop is back)."""
+        self.down = None
+
+    def _close_clients(self, code: int, reason: str) -> None:
+        for client in list(self._clients):
+            client.close = (code, reason)
+            client.wake.set()
+
     # --- consumer side (event loop) ------------------------------------------------------
     async def serve(self, ws: WebSocket, decimate: int = 1) -> None:
         """Run one websocket client until it disconnects."""
-        if len(self._clients) >= self.max_clients:
-            await ws.close(code=1013, reason="too many stream clients")
-            return
         await ws.accept()
+        # Accepted first: a close before the handshake is a bare HTTP 403 to the client.
+        if len(self._clients) >= self.max_clients:
+            await ws.close(code=1013, reason="too many clients")
+            return
+        if self.down is not None:
+            await ws.close(code=self.down[0], reason=self.down[1])
+            return
         client = _Client(decimate=max(1, int(decimate)), queue_frames=self.queue_frames)
         self._clients.add(client)
         sender = asyncio.create_task(self._send_loop(ws, client))
@@ -176,6 +204,9 @@ class StreamHub:
                 while client.queue:
                     await ws.send_text(client.queue.popleft())
                     client.sent += 1
+                if client.close is not None:
+                    await ws.close(code=client.close[0], reason=client.close[1])
+                    return
         except (WebSocketDisconnect, RuntimeError, OSError):
             return
 

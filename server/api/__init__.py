@@ -4,13 +4,26 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from . import controller, health, lease, model, reference, run, runs, simulate, state, stream
+from . import (
+    controller,
+    health,
+    lease,
+    model,
+    reference,
+    run,
+    runs,
+    schema,
+    simulate,
+    state,
+    stream,
+)
 
 __all__ = ["routers"]
 
 routers: tuple[APIRouter, ...] = (
     health.router,
     state.router,
+    schema.router,
     controller.router,
     reference.router,
     run.router,

@@ -12,15 +12,17 @@ from fastapi.responses import StreamingResponse
 
 from ..deps import LabDep
 from ..errors import LabError
-from ..recorder import RunNotFound
+from ..recorder import RunNotFound, csv_filename
 from ..schemas import ERROR_RESPONSES, RunMeta
 
 router = APIRouter(prefix="/api", tags=["runs"], responses=ERROR_RESPONSES)
 
 RunId = Annotated[int, PathParam(ge=1, le=10**9, description="run id")]
 _SUMMARY_KEYS = (
-    "id", "status", "started_at", "ended_at", "n_samples", "duration_s", "controller",
-    "reference", "end_reason", "operator", "metrics",
+    "id", "status", "started_at", "ended_at", "n_samples", "duration_s", "requested_duration_s",
+    "controller", "reference", "end_reason", "mode_after", "operator", "metrics",
+    "cycles_executed", "cycles_skipped", "rows_recorded", "samples_lost", "lost_samples",
+    "csv_filename", "recording_error",
 )  # fmt: skip
 
 
@@ -60,12 +62,14 @@ def _read_upto(path: Path, size: int, chunk: int = 1 << 16) -> Iterator[bytes]:
     responses={200: {"content": {"text/csv": {}}, "description": "samples, one row per cycle"}},
 )
 def download_run_csv(lab: LabDep, run_id: RunId) -> StreamingResponse:
-    """The run's samples as CSV (header: column names; SI units; a growing file while recording)."""
+    """The run's samples as CSV: header ``name [unit]`` (SI; ``[1]`` dimensionless), ``t`` from
+    0 at the run's first sample (``t0_s`` in the metadata is the loop time it had); a growing
+    file while recording."""
     _meta(lab, run_id)
     path = lab.recorder.csv_path(run_id)
     size = path.stat().st_size
     return StreamingResponse(
         _read_upto(path, size),
         media_type="text/csv",
-        headers={"Content-Disposition": f'attachment; filename="run-{run_id:06d}.csv"'},
+        headers={"Content-Disposition": f'attachment; filename="{csv_filename(run_id)}"'},
     )

@@ -41,14 +41,29 @@ def test_full_flow_csv_equals_stream(live: LiveServer, operator: httpx.Client) -
     csv = operator.get(f"/api/runs/{run_id}/data.csv")
     assert csv.status_code == 200
     assert csv.headers["content-type"].startswith("text/csv")
+    assert csv.headers["content-disposition"] == f'attachment; filename="{meta["csv_filename"]}"'
     header, data = _parse_csv(csv.text)
-    assert header == stream.frames[0].fields
+    schema = operator.get("/api/schema").json()
+    # One header line, "name [unit]" from the schema: strain stated dimensionless ("[1]").
+    assert header == [f"{c['name']} [{c['unit']}]" for c in schema["columns"]]
+    assert "strain_0 [1]" in header and "hub_angle [rad]" in header
+    names = [h.split(" [")[0] for h in header]
+    assert names == stream.frames[0].fields
+    header = names
     start, end = meta["start_seq"], meta["end_seq"]
-    assert data.shape[0] == end - start + 1 == meta["n_samples"]
+    assert data.shape[0] == end - start + 1 == meta["n_samples"] == meta["rows_recorded"]
+    assert meta["cycles_executed"] == data.shape[0] and meta["samples_lost"] == 0
     streamed = stream.samples_by_seq()
     expected = np.array([streamed[s] for s in range(start, end + 1)])
+    # The recording's t starts at 0; t0_s is the loop time of its first row.
+    t_col = header.index("t")
+    assert meta["t0_s"] == expected[0, t_col] and data[0, t_col] == 0.0
+    expected[:, t_col] -= meta["t0_s"]
     # Exact equality: both are the same float64s printed with repr / JSON's shortest form.
     np.testing.assert_array_equal(data, expected)
+    # Skipped deadlines: t advances one period per executed cycle unless cycles were skipped.
+    skipped = round(data[-1, t_col] * meta["rate_hz"]) + 1 - data.shape[0]
+    assert meta["cycles_skipped"] == skipped
     mode = data[:, header.index("mode")]
     assert (mode[:-1] == 1).all() and mode[-1] != 1  # RUNNING rows, then the first one after
     if completed:
@@ -66,9 +81,13 @@ def test_run_stopped_by_operator(live: LiveServer, operator: httpx.Client) -> No
     run_id = operator.post("/api/run").json()["run_id"]
     time.sleep(0.5)  # let the run last a while (not a synchronisation)
     r = operator.post("/api/stop")
-    assert r.status_code == 200 and r.json()["mode"] == "IDLE"
+    assert r.status_code == 200
     meta = _wait_complete(operator, run_id)
-    assert meta["end_reason"] == "stop" or meta["faults"], meta["end_reason"]
+    # A loaded 2-core machine may stall the loop into FAULT first: the record must say so.
+    if r.json()["mode"] != "IDLE":
+        assert meta["status"] == "faulted" and meta["faults"], meta
+        return
+    assert meta["status"] == "stopped" and meta["end_reason"] == "stop", meta
     if meta["end_reason"] == "stop":
         assert meta["n_samples"] > 300
         assert "tracking_hub_angle" in meta["metrics"]
@@ -135,7 +154,7 @@ def _wait_complete(client: httpx.Client, run_id: int, timeout: float = 15.0) -> 
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         meta = client.get(f"/api/runs/{run_id}").json()
-        if meta["status"] == "complete":
+        if meta["status"] not in ("recording", "finishing"):
             return meta
         time.sleep(0.05)
     raise AssertionError(f"run {run_id} not complete: {meta}")

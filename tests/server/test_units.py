@@ -12,7 +12,7 @@ from pydantic import ValidationError
 
 from server.config import Settings, is_loopback
 from server.lease import LeaseError, LeaseManager
-from server.recorder import RunRecorder, load_csv
+from server.recorder import RunRecorder, load_csv, run_dir_name
 from server.stream import encode_frame_body
 
 
@@ -89,19 +89,51 @@ def test_frames_decimate_on_sample_numbers() -> None:
     assert encode_frame_body("[]", rows[:1], 5, 4) is None  # nothing to send
 
 
+def _recorder(path: Path) -> RunRecorder:
+    return RunRecorder(path, [("t", "s"), ("mode", "1")], rate_hz=1000.0)
+
+
 def test_recorder_marks_a_cut_run_interrupted(tmp_path: Path) -> None:
-    fields = ["t", "mode"]
-    rec = RunRecorder(tmp_path, fields)
-    run_id = rec.start({"start_seq": 10, "reference": {"kind": "step", "amplitude": 0.1}})
-    rec.append(np.array([[0.0, 1.0], [0.001, 1.0]]), 10)
-    rec.append(np.array([[0.001, 1.0], [0.002, 1.0]]), 11)  # overlap: only the new row kept
-    with open(tmp_path / f"run-{run_id:06d}" / "samples.csv", "a") as f:
-        f.write("0.003,1")  # half a line, as a crash would leave it
+    rec = _recorder(tmp_path)
+    run_id = rec.open({"reference": {"kind": "step", "amplitude": 0.1}})
+    rec.started(10)
+    rec.append(np.array([[5.0, 1.0], [5.001, 1.0]]), 10)
+    rec.append(np.array([[5.001, 1.0], [5.002, 1.0]]), 11)  # overlap: only the new row kept
+    with open(tmp_path / run_dir_name(run_id) / "samples.csv", "a") as f:
+        f.write("0.003,1")  # a last line without its newline, as a crash would leave it
     # A new process finds the run still "recording".
-    again = RunRecorder(tmp_path, fields)
+    again = _recorder(tmp_path)
     meta = again.get(run_id)
     assert meta["status"] == "interrupted" and meta["n_samples"] == 4
-    header, data = load_csv(again.csv_path(run_id))
-    assert header == fields
-    np.testing.assert_array_equal(data[:3, 0], [0.0, 0.001, 0.002])
-    assert again.start({"start_seq": 0}) == run_id + 1
+    assert meta["t0_s"] == 5.0
+    header = (tmp_path / run_dir_name(run_id) / "samples.csv").read_text().splitlines()[0]
+    assert header == "t [s],mode [1]"  # units in the header
+    names, data = load_csv(again.csv_path(run_id))
+    assert names == ["t", "mode"]
+    # t from 0: 5.001 - 5.0 in float64 (not 0.001 exactly), as the recorder subtracts
+    np.testing.assert_array_equal(data[:3, 0], [0.0, 5.001 - 5.0, 5.002 - 5.0])
+    assert again.open({}) == run_id + 1
+
+
+def test_recorder_lists_finishing_and_unreadable_runs_as_interrupted(tmp_path: Path) -> None:
+    rec = _recorder(tmp_path)
+    a = rec.open({})
+    rec.started(0)
+    rec.append(np.array([[0.0, 1.0], [0.001, 1.0]]), 0)
+    rec.finish({"end_seq": 1}, end_state="complete", wait=True)
+    b = rec.open({})
+    rec.started(0)
+    rec.discard()  # a run the loop refused leaves nothing
+    assert not (tmp_path / run_dir_name(b)).exists()
+    c = rec.open({})
+    meta_c = tmp_path / run_dir_name(c) / "meta.json"
+    meta_c.write_text(json.dumps({**json.loads(meta_c.read_text()), "status": "finishing"}))
+    d = c + 1
+    (tmp_path / run_dir_name(d)).mkdir()
+    (tmp_path / run_dir_name(d) / "meta.json").write_text('{"id": 4, "stat')  # half written
+    again = _recorder(tmp_path)
+    runs = {m["id"]: m for m in again.list_runs()}
+    assert runs[a]["status"] == "complete"
+    assert runs[a]["cycles_executed"] == 2 and runs[a]["rows_recorded"] == 2
+    assert runs[c]["status"] == "interrupted"
+    assert runs[d]["status"] == "interrupted" and "unreadable" in runs[d]["end_reason"]

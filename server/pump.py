@@ -1,0 +1,162 @@
+"""The pump room: ring → stream, 3D scene and recording, ``stream_hz`` times a second.
+
+Owns the ``flexlab-pump`` thread and its cursor into the loop's ring. Each tick it copies the
+rows the loop published since the last tick (never blocking the loop), hands them to the
+stream hub, the newest to the 3D scene (at ``scene_hz``) and the run's rows to the recording.
+It is also where the server notices the loop died: the stream clients are closed with a reason
+(1011) and the run being recorded is closed as ``faulted``. A restarted loop process has a new
+ring: the cursor starts again at its beginning.
+
+May import: server.stream, server.recording, server.status.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from .recording import Recording
+from .status import Status
+from .stream import StreamHub
+
+__all__ = ["Pump", "FINAL_LAG"]
+
+log = logging.getLogger("flexlab.pump")
+
+#: Rows behind the ring's write position that are final: 1 while the loop patches a cycle's
+#: exec_time into the row it already published (controlcore.loop), 0 once rows are final.
+FINAL_LAG = 1
+
+
+class Pump:
+    """The thread moving samples from the loop to their readers."""
+
+    def __init__(
+        self,
+        status: Status,
+        stream: StreamHub,
+        recording: Recording,
+        *,
+        stream_hz: float,
+        scene_hz: float,
+        show: Callable[[np.ndarray], None] | None = None,
+    ) -> None:
+        self.status = status
+        self.stream = stream
+        self.recording = recording
+        self.period_s = 1.0 / stream_hz
+        self.scene_period_s = 1.0 / scene_hz
+        self.show = show
+        self.lost_rows = 0
+        self._ring: Any = None
+        self._seq = 0
+        self._last_scene = 0.0
+        self._was_alive = True
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._tick_lock = threading.Lock()
+
+    @property
+    def loop(self) -> Any:
+        return self.status.loop
+
+    def start(self) -> None:
+        self._ring = self.loop.ring
+        self._seq = self._ring.seq
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._main, name="flexlab-pump", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+
+    def _main(self) -> None:
+        deadline = time.monotonic()
+        failing = False
+        while not self._stop.is_set():
+            deadline += self.period_s
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                deadline = time.monotonic()
+            try:
+                self.tick()
+                failing = False
+            except Exception:  # noqa: BLE001 - the pump must never die
+                if not failing:  # logged once per failure streak, not every tick
+                    log.exception("pump tick failed")
+                failing = True
+
+    def final_seq(self) -> int:
+        """Rows below this sequence number are final."""
+        return self.loop.ring.seq - FINAL_LAG
+
+    def tick(self) -> None:
+        """One pump tick: notice a dead or restarted loop, stream, show, record."""
+        with self._tick_lock:
+            alive = self.status.alive
+            if not alive:
+                if self._was_alive:
+                    self._loop_went_down()
+                self._was_alive = False
+                return
+            if not self._was_alive:
+                self.stream.reopen()
+            self._was_alive = True
+            ring = self.loop.ring
+            if ring is not self._ring or ring.seq < self._seq:
+                self._ring = ring  # a new loop process: its ring starts again at 0
+                self._seq = 0
+            final = ring.seq - FINAL_LAG
+            if final > self._seq:
+                rows, nxt = ring.read_since(self._seq, max_rows=final - self._seq)
+                first = nxt - rows.shape[0]
+                if first > self._seq:
+                    self.lost_rows += first - self._seq
+                self._seq = nxt
+                if rows.shape[0]:
+                    self.stream.publish(rows, first)
+                    self._show(rows[-1])
+            if self.recording.recorder.active_id is not None:
+                with self.recording.lock:
+                    self.recording.step(ring, final)
+
+    def drain(self, timeout_s: float = 0.2) -> None:
+        """Wait (bounded) for the loop's next rows, then record them (recording lock held)."""
+        if not self.status.alive:
+            return
+        want = self.loop.ring.seq + 1 + FINAL_LAG
+        deadline = time.monotonic() + timeout_s
+        # Bounded poll of shared memory: the next rows are at most a few periods away.
+        while self.loop.ring.seq < want and time.monotonic() < deadline:
+            time.sleep(0.001)
+        self.recording.step(self.loop.ring, self.final_seq())
+
+    def _loop_went_down(self) -> None:
+        reason = self.status.get(fresh=True)["reason"]
+        log.error("the control loop is down: %s", reason)
+        self.stream.close_all_threadsafe(1011, f"control loop down: {reason}"[:120])
+        with self.recording.lock:
+            if self.recording.recorder.active_id is not None:
+                self.recording.close(None, reason, faulted=True)
+
+    def _show(self, row: np.ndarray) -> None:
+        if self.show is None:
+            return
+        now = time.monotonic()
+        if now - self._last_scene < self.scene_period_s:
+            return
+        self._last_scene = now
+        try:
+            self.show(row)
+        except Exception:  # noqa: BLE001 - the view is optional; never stop the pump
+            log.exception("3D scene update failed; the scene is switched off")
+            self.show = None
