@@ -99,6 +99,9 @@ class Settings(BaseSettings):
     viser: bool = Field(True, description="Start the 3D viser scene.")
     viser_host: str = Field("127.0.0.1", description="Address the viser server binds to.")
     viser_port: int = Field(8081, ge=0, le=65535, description="Port of the viser server.")
+    viser_max_clients: int = Field(
+        128, ge=1, le=10_000, description="3D viewers relayed at /viser (more: closed 1013)."
+    )
     max_body_bytes: int = Field(
         64 * 1024, ge=1024, le=16 * 1024 * 1024, description="[B] larger bodies get 413."
     )

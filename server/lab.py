@@ -28,6 +28,7 @@ from controlcore.controllers import gain_schemas
 from controlcore.loop import ControlLoop, LoopCommandError
 from controlcore.loop_process import LoopProcess
 
+from . import viz
 from .config import Settings
 from .errors import LabError
 from .lease import LeaseManager
@@ -94,7 +95,7 @@ class Lab:
             run_max_s=settings.run_max_s,
             data_max_bytes=settings.data_max_bytes,
         )
-        self.scene: Any = None
+        self.scene: viz.BeamScene | None = None
         self.pump = Pump(
             self.status,
             self.stream,
@@ -136,14 +137,14 @@ class Lab:
         if self.settings.viser if scene is None else scene:
             self.scene = _start_scene(self.loop.model, self.settings)
             if self.scene is not None:
+                self._scene_columns = viz.SceneColumns.from_schema(self.schema)
                 self.pump.show = self._show
         self.pump.start()
         if self.settings.simulate_prewarm:
             self.sim.prewarm()
 
     def _show(self, row: np.ndarray) -> None:
-        sample = self.schema.row_to_dict(row)
-        self.scene.update(sample, sample["reference"])
+        self.scene.show_row(row, self._scene_columns)
 
     def close(self) -> None:
         """Stop everything; the loop writes the safe command and deactivates the backend."""
@@ -368,17 +369,15 @@ class Lab:
         job = self.sim.job(
             request,
             fields=self.fields,
-            sim_config=json_safe(self.rig.experiment_config(request.get("model"))),
+            sim_config=self.rig.experiment_config(request.get("model")).model_dump(mode="json"),
             controller=live["controller"],
             reference=live["reference"],
         )
         return self.sim.run(job)
 
 
-def _start_scene(model: Any, settings: Settings) -> Any:
+def _start_scene(model: Any, settings: Settings) -> viz.BeamScene | None:
     """The viser scene, or None when it fails to start (the lab works without it)."""
-    from . import viz
-
     try:
         return viz.BeamScene(model, host=settings.viser_host, port=settings.viser_port)
     except Exception:  # noqa: BLE001 - the lab works without its 3D view

@@ -21,6 +21,7 @@ from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
 
+from . import viz
 from .api import routers
 from .config import Settings
 from .errors import BodyLimitMiddleware, install_error_handlers
@@ -69,7 +70,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             lab.start()
             lab.stream.bind(asyncio.get_running_loop())
             app.state.lab = lab
-            app.state.viz = lab.scene  # the BeamScene, or None: always set (server.viz reads it)
+            if settings.viser:
+                viz.attach_scene(app, lab.scene, max_relay_clients=settings.viser_max_clients)
             log.info("lab ready: backend %s at %g Hz", settings.backend, settings.rate_hz)
             yield
         finally:
@@ -93,12 +95,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for router in routers:
         app.include_router(router)
     if settings.viser:
-        try:
-            from . import viz
-        except ImportError as exc:  # the 3D view is optional
-            log.info("no 3D view router: %s", exc)
-        else:
-            app.include_router(viz.router)
+        app.include_router(viz.router)
     web_dir = settings.resolved_web_dir()
     if web_dir.is_dir():
         app.mount("/", StaticFiles(directory=web_dir, html=True), name="web")

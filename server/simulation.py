@@ -24,10 +24,10 @@ from typing import Any
 import numpy as np
 
 from controlcore.loop import ControlLoop, LoopCommandError
+from controlcore.simrig import SimRigConfig
 
 from .errors import LabError
 from .metrics import run_metrics
-from .rig import build_sim
 
 __all__ = ["Simulator", "run_simulation", "children_ignore_sigint"]
 
@@ -65,7 +65,7 @@ def run_simulation(job: dict[str, Any]) -> dict[str, Any]:
     rate = float(job["rate_hz"])
     duration = float(job["duration_s"])
     try:
-        rig = build_sim(job["sim"], rate, "virtual")
+        rig = SimRigConfig.parse(job["sim"]).build(rate, "virtual")
         loop = ControlLoop(rig, rate_hz=rate, virtual_time=True, ring_seconds=duration + 1.0)
         ctrl = job["controller"]
         loop.set_controller(ctrl["name"], ctrl.get("gains") or {})

@@ -6,6 +6,7 @@ from fastapi import APIRouter
 
 from . import (
     controller,
+    exports,
     health,
     lease,
     model,
@@ -28,6 +29,7 @@ routers: tuple[APIRouter, ...] = (
     reference.router,
     run.router,
     model.router,
+    exports.router,  # before runs: /api/runs/compare is not a run id
     runs.router,
     simulate.router,
     lease.router,
