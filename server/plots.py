@@ -98,7 +98,11 @@ def _mark_events(ax: Axes, run: RunData, shift: float) -> None:
 def _finish(fig: Figure, axes: Sequence[Axes], xlabel: str) -> None:
     for ax in axes:
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="best", fontsize=8, framealpha=0.8)
+        handles, labels = ax.get_legend_handles_labels()
+        # The runs first, the note on what dashed lines are last.
+        order = sorted(range(len(labels)), key=lambda k: labels[k].startswith("reference ("))
+        ax.legend([handles[k] for k in order], [labels[k] for k in order],
+                  loc="best", fontsize=8, framealpha=0.8)  # fmt: skip
     axes[-1].set_xlabel(xlabel)
     fig.align_ylabels(axes)
 

@@ -23,10 +23,10 @@ from starlette.requests import HTTPConnection
 from ..envelopes import envelope
 from ..errors import LabError
 from ..exports import MEDIA_TYPES, export_filename, iter_mat, iter_mcap, iter_zip
+from ..plots import compare_figure, figure_png, run_figure
 from ..recorder import RunNotFound
 from ..run_compare import MAX_RUNS, MIN_RUNS, compare_runs
 from ..run_data import RunData, open_run, run_dir
-from ..run_plots import compare_figure, figure_png, run_figure
 from ..schemas import ERROR_RESPONSES
 
 __all__ = ["router"]

@@ -13,13 +13,14 @@ from __future__ import annotations
 import socket
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
+import httpx
 import numpy as np
 import uvicorn
 from fastapi import FastAPI
@@ -41,6 +42,7 @@ class RunSpec:
     start: float = 0.1  # [s] the step's time from the run start
     duration: float = 1.5  # [s]
     gain_change_at: int | None = None  # row index of a recorded live gain change
+    operator: str = "alice"
 
 
 def simulated_rows(spec: RunSpec, t_origin: float = 12.5) -> np.ndarray:
@@ -76,13 +78,13 @@ def simulated_rows(spec: RunSpec, t_origin: float = 12.5) -> np.ndarray:
     return rows
 
 
-def record_run(recorder: RunRecorder, spec: RunSpec, *, operator: str = "alice") -> int:
+def record_run(recorder: RunRecorder, spec: RunSpec) -> int:
     """Write one run through the recorder's own API; returns its id."""
     rows = simulated_rows(spec)
     start_seq = 1000
     meta: dict[str, Any] = {
         "duration_s": spec.duration,
-        "operator": operator,
+        "operator": spec.operator,
         "controller": {"name": "joint_pd", "gains": {"kp": spec.kp, "kd": spec.kd}},
         "reference": {
             "kind": "step",
@@ -169,3 +171,19 @@ def serve(app: FastAPI) -> Iterator[str]:
         server.should_exit = True
         thread.join(10)
         sock.close()
+
+
+def write_runs(data_dir: Path, specs: Sequence[RunSpec]) -> Path:
+    """Record ``specs`` as runs 1, 2, ... under ``data_dir``."""
+    recorder = make_recorder(data_dir)
+    for spec in specs:
+        record_run(recorder, spec)
+    return data_dir
+
+
+@contextmanager
+def client_for(data_dir: Path) -> Iterator[httpx.Client]:
+    """An HTTP client of a real uvicorn serving the exports router over ``data_dir``."""
+    with serve(make_app(make_recorder(data_dir))) as url:
+        with httpx.Client(base_url=url, timeout=60.0) as client:
+            yield client

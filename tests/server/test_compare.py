@@ -17,7 +17,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from recorded_runs import SCHEMA, RunSpec, make_app, make_recorder, record_run, serve
+from recorded_runs import SCHEMA, RunSpec, client_for, make_recorder, record_run, write_runs
 
 SPECS = (
     RunSpec(kp=1.5, kd=0.6, gain_change_at=500),
@@ -28,19 +28,12 @@ SPECS = (
 
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("runs")
-    rec = make_recorder(path)
-    for spec in SPECS:
-        record_run(rec, spec)
-    return path
+    return write_runs(tmp_path_factory.mktemp("runs"), SPECS)
 
 
 @pytest.fixture(scope="module")
 def http(data_dir: Path) -> Iterator[httpx.Client]:
-    with (
-        serve(make_app(make_recorder(data_dir))) as url,
-        httpx.Client(base_url=url, timeout=60.0) as client,
-    ):
+    with client_for(data_dir) as client:
         yield client
 
 

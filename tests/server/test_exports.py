@@ -12,7 +12,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from recorded_runs import SCHEMA, RunSpec, make_app, make_recorder, record_run, serve
+from recorded_runs import SCHEMA, RunSpec, client_for, write_runs
 
 from server.exports import EVENTS_TOPIC, SAMPLES_TOPIC, write_export
 
@@ -21,19 +21,16 @@ GAIN_ROW = 600  # row index of the recorded live gain change
 
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("runs")
-    rec = make_recorder(path)
-    record_run(rec, RunSpec(kp=1.5, kd=0.6, gain_change_at=GAIN_ROW))
-    record_run(rec, RunSpec(kp=3.0, kd=0.8), operator="bob")
-    return path
+    specs = [
+        RunSpec(kp=1.5, kd=0.6, gain_change_at=GAIN_ROW),
+        RunSpec(kp=3.0, kd=0.8, operator="bob"),
+    ]
+    return write_runs(tmp_path_factory.mktemp("runs"), specs)
 
 
 @pytest.fixture(scope="module")
 def http(data_dir: Path) -> Iterator[httpx.Client]:
-    with (
-        serve(make_app(make_recorder(data_dir))) as url,
-        httpx.Client(base_url=url, timeout=60.0) as client,
-    ):
+    with client_for(data_dir) as client:
         yield client
 
 

@@ -12,10 +12,10 @@ import matplotlib.colors as mcolors
 import matplotlib.image as mimage
 import numpy as np
 import pytest
-from recorded_runs import SCHEMA, RunSpec, make_app, make_recorder, record_run, serve
+from recorded_runs import SCHEMA, RunSpec, client_for, write_runs
 
+from server.plots import compare_figure, run_figure, write_plot
 from server.run_data import open_run
-from server.run_plots import compare_figure, run_figure, write_plot
 
 SPECS = (
     RunSpec(kp=1.5, kd=0.6, gain_change_at=700),
@@ -28,19 +28,12 @@ DPI = 120
 
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("runs")
-    rec = make_recorder(path)
-    for spec in SPECS:
-        record_run(rec, spec)
-    return path
+    return write_runs(tmp_path_factory.mktemp("runs"), SPECS)
 
 
 @pytest.fixture(scope="module")
 def http(data_dir: Path) -> Iterator[httpx.Client]:
-    with (
-        serve(make_app(make_recorder(data_dir))) as url,
-        httpx.Client(base_url=url, timeout=60.0) as client,
-    ):
+    with client_for(data_dir) as client:
         yield client
 
 
