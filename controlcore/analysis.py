@@ -10,13 +10,15 @@ Pure functions on sampled arrays (time [s] and signals in SI), returning named r
   (:class:`TrackingMetrics`).
 - :func:`amplitude_spectrum` and :func:`find_peaks`: single-sided amplitude spectrum with a
   Hann window and refined peak frequencies (the paper's Fig. 8).
+- :func:`run_metrics`: the metrics of a whole run (a ``controlcore.experiment.RunResult``,
+  simulated or recorded), the one function every entry point uses.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -30,28 +32,35 @@ __all__ = [
     "SpectralPeak",
     "amplitude_spectrum",
     "find_peaks",
+    "run_metrics",
+    "json_ready",
+    "STEP_KINDS",
+    "TRACKING_KINDS",
 ]
 
 FloatArray = npt.NDArray[np.float64]
 
 
-def _clean(v: object) -> object:
-    """JSON-ready copy: floats made plain, non-finite floats → None, containers recursed."""
+def json_ready(v: Any) -> Any:
+    """JSON-ready copy: numpy scalars made plain, non-finite floats → None, dict keys made
+    strings, lists/tuples/arrays recursed, anything else by its ``str``."""
     if isinstance(v, bool | int | str) or v is None:
         return v
+    if isinstance(v, np.bool_):
+        return bool(v)
     if isinstance(v, np.integer):
         return int(v)
     if isinstance(v, float | np.floating):
         return float(v) if math.isfinite(v) else None
     if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
+        return {str(k): json_ready(x) for k, x in v.items()}
     if isinstance(v, list | tuple | np.ndarray):
-        return [_clean(x) for x in v]
-    return v
+        return [json_ready(x) for x in v]
+    return str(v)
 
 
 def _json_ready(d: dict) -> dict:
-    out = _clean(d)
+    out = json_ready(d)
     assert isinstance(out, dict)
     return out
 
@@ -206,9 +215,10 @@ def tracking_metrics(
     *,
     frequency_hz: float | None = None,
     t_from: float = 0.0,
+    t_to: float | None = None,
     method: Literal["harmonic_fit", "cross_correlation"] = "harmonic_fit",
 ) -> TrackingMetrics:
-    """Tracking error of ``y`` against ``reference`` (both [rad]) from ``t_from`` [s] on.
+    """Tracking error of ``y`` against ``reference`` (both [rad]) over [t_from, t_to) [s].
 
     The fundamental is ``frequency_hz`` or, when not given, the largest peak of the
     reference's spectrum. ``method="harmonic_fit"`` fits both signals with a sine at that
@@ -220,8 +230,10 @@ def tracking_metrics(
     """
     ta, ra, ya = _as_arrays(t, reference, y)
     keep = ta >= t_from
+    if t_to is not None:
+        keep &= ta < t_to
     if np.count_nonzero(keep) < 4:
-        raise ValueError("fewer than 4 samples after t_from")
+        raise ValueError("fewer than 4 samples in the analysed window")
     if method not in ("harmonic_fit", "cross_correlation"):
         raise ValueError(f"method must be 'harmonic_fit' or 'cross_correlation', got {method!r}")
     ta, ra, ya = ta[keep], ra[keep], ya[keep]
@@ -366,3 +378,135 @@ def find_peaks(
         peak_amp = math.exp(a1 - 0.25 * (a0 - a2) * delta)
         peaks.append(SpectralPeak(float(f[k] + delta * df), float(peak_amp)))
     return sorted(peaks, key=lambda p: p.frequency_hz)
+
+
+# --- whole runs ---------------------------------------------------------------------------
+#: Reference kinds measured as a rest-to-rest move (step metrics from ``start``).
+STEP_KINDS = ("step", "ramp", "trapezoid", "minimum_jerk")
+#: Reference kinds measured by tracking (error, gain, lag over the active window).
+TRACKING_KINDS = ("sine", "square", "chirp")
+#: Angle signals measured against the reference when the run has them: the encoder's hub
+#: angle and the gauge-estimated tip angle (every run), and the simulator's truth.
+_ANGLES = ("hub_angle", "tip_angle", "true_hub_angle", "true_tip_angle")
+
+
+class _Run(Protocol):
+    t: FloatArray
+    meta: dict[str, Any]
+
+    def __getitem__(self, name: str) -> FloatArray: ...
+
+    def __contains__(self, name: object) -> bool: ...
+
+
+def run_metrics(result: _Run, *, settle_periods: float = 1.0) -> dict[str, Any]:
+    """Metrics of one run, JSON-ready; ``result.meta["reference"]`` is its reference spec.
+
+    Always: ``n_samples``, ``duration_s``, ``peak_torque_nm``, ``peak_tip_deflection_m`` (the
+    gauge estimate; ``peak_true_tip_deflection_m`` too when the truth is there),
+    ``rms_tracking_error_rad`` (reference − encoder angle), ``final_hub_angle_rad``,
+    ``final_tip_angle_rad``, and ``timing`` when the run carries loop timing. Only samples
+    while RUNNING count when a ``mode`` column is there (a recording's last row is the cycle
+    after the stop).
+
+    Step-like references (:data:`STEP_KINDS`) add ``step_<angle>`` for each angle signal
+    present (see :func:`step_metrics`): target offset + amplitude, initial value the offset,
+    measured from the reference's ``start``. Periodic ones (:data:`TRACKING_KINDS`) add
+    ``tracking_<angle>`` over the reference's active window, skipping the first
+    ``settle_periods`` periods (the transient) when enough record remains: a harmonic fit at
+    the frequency for sine and square, a cross-correlation lag at the mean frequency for a
+    chirp. A metric that cannot be computed leaves ``metrics_error`` instead of raising.
+    """
+    t_all = np.asarray(result.t, dtype=float)
+    n = int(t_all.size)
+    out: dict[str, Any] = {"n_samples": n}
+    if n < 2:
+        return _json_ready(out)
+    keep = np.ones(n, dtype=bool)
+    if "mode" in result:
+        running = np.asarray(result["mode"]) == 1
+        if np.count_nonzero(running) >= 2:
+            keep = running
+    col = {name: np.asarray(result[name], dtype=float)[keep] for name in _present(result)}
+    t = t_all[keep]
+    dt = float(np.median(np.diff(t)))
+    out["n_samples"] = int(t.size)
+    out["duration_s"] = float(t[-1] - t[0] + dt)
+    out["peak_torque_nm"] = float(np.max(np.abs(col["torque"])))
+    out["peak_tip_deflection_m"] = float(np.max(np.abs(col["tip_deflection"])))
+    if "true_tip_deflection" in col:
+        out["peak_true_tip_deflection_m"] = float(np.max(np.abs(col["true_tip_deflection"])))
+    err = col["reference"] - col["hub_angle"]
+    out["rms_tracking_error_rad"] = float(np.sqrt(np.mean(err**2)))
+    out["final_hub_angle_rad"] = float(col["hub_angle"][-1])
+    out["final_tip_angle_rad"] = float(col["tip_angle"][-1])
+    if "period_error" in col and "exec_time" in col:
+        pe = np.abs(col["period_error"])
+        out["timing"] = {
+            "period_error_p50_s": float(np.percentile(pe, 50)),
+            "period_error_p99_s": float(np.percentile(pe, 99)),
+            "period_error_max_s": float(pe.max()),
+            "exec_time_p50_s": float(np.percentile(col["exec_time"], 50)),
+            "exec_time_p99_s": float(np.percentile(col["exec_time"], 99)),
+        }
+    reference = dict(result.meta.get("reference") or {})
+    kind = reference.get("kind")
+    angles = [a for a in _ANGLES if a in col]
+    # Run time: t is measured from the run's start, as the reference's own clock.
+    tr = t - t_all[0]
+    try:
+        if kind in STEP_KINDS:
+            offset = float(reference.get("offset", 0.0))
+            target = offset + float(reference["amplitude"])
+            if target != offset:
+                for name in angles:
+                    m = step_metrics(
+                        tr, col[name], target, initial=offset,
+                        t_step=float(reference.get("start", 0.0)),
+                        torque=col["torque"], tip_deflection=col["tip_deflection"],
+                    )  # fmt: skip
+                    out[f"step_{name}"] = m.to_dict()
+        elif kind in TRACKING_KINDS:
+            out.update(_tracking(tr, col, reference, angles, settle_periods))
+    except (ValueError, KeyError, TypeError, FloatingPointError) as exc:
+        out["metrics_error"] = f"{type(exc).__name__}: {exc}"
+    return _json_ready(out)
+
+
+def _present(result: _Run) -> list[str]:
+    names = ["torque", "tip_deflection", "reference", "hub_angle", "tip_angle"]
+    optional = ("true_tip_deflection", "period_error", "exec_time", *_ANGLES)
+    return names + [n for n in optional if n in result and n not in names]
+
+
+def _tracking(
+    t: FloatArray,
+    col: dict[str, FloatArray],
+    reference: dict[str, Any],
+    angles: list[str],
+    settle_periods: float,
+) -> dict[str, Any]:
+    start = float(reference.get("start", 0.0))
+    duration = reference.get("duration")
+    end = start + float(duration) if duration is not None else math.inf
+    if reference["kind"] == "chirp":
+        f0 = 0.5 * (float(reference.get("f0_hz", 0.1)) + float(reference.get("f1_hz", 10.0)))
+        method: Literal["harmonic_fit", "cross_correlation"] = "cross_correlation"
+        skip = 0.0
+    else:
+        f0 = float(reference["frequency_hz"])
+        method = "harmonic_fit"
+        skip = settle_periods / f0
+    dt = float(t[1] - t[0])
+    t_end = min(end, float(t[-1]) + dt)  # the last sample covers one more period
+    t_from = start + skip
+    if t_end - t_from < 1.0 / f0 - 0.5 * dt:  # under a period after the transient: keep it
+        t_from = start
+    out: dict[str, Any] = {}
+    for name in angles:
+        m = tracking_metrics(
+            t, col["reference"], col[name], frequency_hz=f0,
+            t_from=t_from, t_to=None if math.isinf(end) else end, method=method,
+        )  # fmt: skip
+        out[f"tracking_{name}"] = {**m.to_dict(), "analysed_from_s": t_from}
+    return out

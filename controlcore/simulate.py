@@ -48,7 +48,12 @@ class SimResult:
     True plant signals: hub_angle [rad], hub_rate [rad/s], tip_deflection [m], tip_angle [rad],
     root_moment [N m], modal (N, n_plant_modes) [m]. Sensed: strains (N, n_gauges) [-],
     measured_angle [rad] (encoder). Estimated: modal_estimate (N, n_gauges) [m],
-    tip_deflection_estimate [m]. Commands: torque [N m] applied, reference [rad] and its rate.
+    tip_deflection_estimate [m], hub_rate_estimate [rad/s], root_moment_estimate [N m] (what
+    the controller saw). Commands: torque [N m] applied, torque_requested [N m] (before the
+    saturation), reference [rad] and its rate.
+
+    ``controlcore.experiment.run_experiment(spec, engine="fast")`` wraps this in a
+    ``RunResult`` with the control loop's signal names.
     """
 
     t: FloatArray
@@ -66,6 +71,9 @@ class SimResult:
     reference: FloatArray
     reference_rate: FloatArray
     meta: dict = field(default_factory=dict)
+    hub_rate_estimate: FloatArray = field(default_factory=lambda: np.zeros(0))
+    root_moment_estimate: FloatArray = field(default_factory=lambda: np.zeros(0))
+    torque_requested: FloatArray = field(default_factory=lambda: np.zeros(0))
 
     def to_dict(self) -> dict[str, list]:
         """Plain lists, JSON-ready."""
@@ -226,7 +234,7 @@ def _run_linear(
     cur[i_tip] = est.tip_row @ cur[i_q : i_q + nm]
     cur[i_mom] = est.moment_row @ cur[i_q : i_q + nm]
     zeros = bytes(8 * steps)
-    torque, angle, refv, refr = (array("d", zeros) for _ in range(4))
+    torque, angle, refv, refr, rates, wanted = (array("d", zeros) for _ in range(6))
     res = Encoder(p.encoder_counts_per_rev).resolution
     arm = p.hub_radius + p.beam_length
     ah, bh = est.hub_rate_filter.a, est.hub_rate_filter.b
@@ -251,10 +259,12 @@ def _run_linear(
         if evaluate is not None:
             r = evaluate(t)
         u = fn(m, r) if takes_ref else fn(t, m)
+        wanted[k] = u
         u = 0.0 if not isfinite(u) else (limit if u > limit else (-limit if u < -limit else u))
         cur[i_u] = u
         torque[k] = u
         angle[k] = theta
+        rates[k] = rate
         refv[k] = r.value
         refr[k] = r.rate
         dot(F, cur, out=nxt)
@@ -265,6 +275,9 @@ def _run_linear(
     strains = states @ S.T
     modal_estimate = strains @ E.T
     return SimResult(
+        hub_rate_estimate=np.frombuffer(rates, dtype=float),
+        root_moment_estimate=modal_estimate @ est.moment_row,
+        torque_requested=np.frombuffer(wanted, dtype=float),
         t=np.arange(steps) * dt,
         hub_angle=true[:, 0].copy(),
         hub_rate=true[:, 1].copy(),
@@ -311,6 +324,9 @@ def _run_general(
     strains = np.empty((steps, ng))
     qhat = np.empty((steps, nm))
     tip_hat = np.empty(steps)
+    rate_hat = np.empty(steps)
+    moment_hat = np.empty(steps)
+    wanted = np.empty(steps)
     meas_angle = np.empty(steps)
     torque = np.empty(steps)
     refv = np.empty(steps)
@@ -332,11 +348,14 @@ def _run_general(
         if evaluate is not None:
             r = evaluate(t)
         u = fn(m, r) if takes_ref else fn(t, m)
+        wanted[k] = u
         u = 0.0 if not math.isfinite(u) else max(-limit, min(limit, u))
         true[k] = C_true @ s
         strains[k] = reading.strains
         qhat[k] = m.modal
         tip_hat[k] = m.tip_deflection
+        rate_hat[k] = m.hub_rate
+        moment_hat[k] = m.root_moment
         meas_angle[k] = reading.hub_angle
         torque[k] = u
         refv[k] = r.value
@@ -358,4 +377,7 @@ def _run_general(
         reference=refv,
         reference_rate=refr,
         meta={"dt": dt, "path": "general", "n_modes": model.n_modes},
+        hub_rate_estimate=rate_hat,
+        root_moment_estimate=moment_hat,
+        torque_requested=wanted,
     )

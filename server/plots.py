@@ -5,14 +5,18 @@ Recorded runs (``GET /api/runs/{id}/plot.png``, ``/api/runs/compare.png``, ``fle
 shared axes, time-aligned at the run start or at the reference step. Long runs are drawn from
 their min/max envelope at a few samples per output pixel (``server.envelopes``), which looks
 the same as every sample and keeps a 600 s run fast.
+
+The paper presets (``flexlab reproduce``; section "paper presets (H1)" at the end, kept apart):
+``write_preset_figure`` draws a ``controlcore.experiments`` preset's output by its
+``figure_kind`` and ``reproduce_preset`` runs one and writes its JSON and PNG.
 """
 
 from __future__ import annotations
 
 import io
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -20,10 +24,25 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from controlcore.experiment import RunResult
+from controlcore.experiments import Preset, PresetOutput, run_preset
+
 from .envelopes import envelope
 from .run_data import RunData, controller_text, open_run
 
-__all__ = ["run_figure", "compare_figure", "figure_png", "write_plot", "Align"]
+__all__ = [
+    "run_figure",
+    "compare_figure",
+    "figure_png",
+    "write_plot",
+    "Align",
+    "step_figure",
+    "bending_figure",
+    "spectrum_figure",
+    "preset_figure",
+    "write_preset_figure",
+    "reproduce_preset",
+]
 
 FloatArray = npt.NDArray[np.float64]
 Align = Literal["start", "step"]
@@ -179,3 +198,106 @@ def write_plot(run_dirs: Sequence[Path], out_path: Path, *, align: Align = "star
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_bytes(figure_png(fig))
     return out_path
+
+
+# --- paper presets (H1) ---------------------------------------------------------------------
+def step_figure(res: RunResult, title: str, *, strain_volts: float | None = None) -> Figure:
+    """Reference, true tip and hub angles; tip deflection (or gauge 1 in volts); torque."""
+    fig = Figure(figsize=(8, 8), layout="constrained")
+    ax = fig.subplots(3, 1, sharex=True)
+    ax[0].plot(res.t, res["reference"], "b-", lw=1, label="reference")
+    ax[0].plot(res.t, res["true_tip_angle"], "r-", lw=1, label="tip angle")
+    ax[0].plot(res.t, res["true_hub_angle"], "k--", lw=0.8, label="hub angle")
+    ax[0].set_ylabel("angle [rad]")
+    ax[0].legend(loc="lower right")
+    ax[0].set_title(title)
+    if strain_volts is None:
+        ax[1].plot(res.t, res["true_tip_deflection"] * 1e3, "r-", lw=1)
+        ax[1].set_ylabel("tip deflection [mm]")
+    else:
+        ax[1].plot(res.t, res["strain_0"] * strain_volts, "r-", lw=1)
+        ax[1].set_ylabel("gauge 1 output [V]")
+    ax[2].plot(res.t, res["torque"], "k-", lw=0.8)
+    ax[2].set_ylabel("torque [N m]")
+    ax[2].set_xlabel("time [s]")
+    for a in ax:
+        a.grid(True, alpha=0.3)
+    return fig
+
+
+def bending_figure(res: RunResult, title: str) -> Figure:
+    """Hub angle against the servo set-point, and the tip deflection (Fig. 7)."""
+    fig = Figure(figsize=(8, 6), layout="constrained")
+    ax = fig.subplots(2, 1, sharex=True)
+    ax[0].plot(res.t, res["true_hub_angle"], "k-", lw=1, label="hub angle")
+    ax[0].plot(res.t, res["reference"], "b--", lw=0.8, label="servo set-point")
+    ax[0].set_ylabel("angle [rad]")
+    ax[0].legend(loc="lower right")
+    ax[0].set_title(title)
+    n = sum(1 for name in res.names if name.startswith("true_q_"))
+    ax[1].plot(res.t, res["true_tip_deflection"] * 1e3, "b-", lw=1, label=f"simulated ({n} modes)")
+    ax[1].set_ylabel("tip deflection [mm]")
+    ax[1].set_xlabel("time [s]")
+    for a in ax:
+        a.grid(True, alpha=0.3)
+    return fig
+
+
+def spectrum_figure(extras: dict[str, Any], title: str) -> Figure:
+    """Semilog amplitude spectrum with its peaks annotated, the paper's peaks dotted red."""
+    spec, peaks = extras["spectrum"], extras["peaks"]
+    fig = Figure(figsize=(8, 4.5), layout="constrained")
+    ax = fig.subplots()
+    keep = spec.frequencies_hz <= extras.get("plot_max_hz", spec.frequencies_hz[-1])
+    ax.semilogy(spec.frequencies_hz[keep], spec.amplitude[keep] * 1e3, "b-", lw=1)
+    for p in peaks:
+        ax.annotate(
+            f"{p.frequency_hz:.2f} Hz",
+            (p.frequency_hz, p.amplitude * 1e3),
+            textcoords="offset points",
+            xytext=(4, 6),
+        )
+    for f in extras.get("paper_peaks_hz", []):
+        ax.axvline(f, color="r", ls=":", lw=0.8)
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel("tip deflection amplitude [mm]")
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3, which="both")
+    return fig
+
+
+_TITLES = {
+    "fig7_open_loop_bending": "Fig. 7 (sim): tip deflection with the hub on a position servo",
+    "fig8_fft": "Fig. 8 (sim): spectrum, hub on a servo (red dotted: the paper's peaks)",
+    "fig8_hub_free_fft": "Hub free (0.5 N m, 50 ms pulse): the system modes, not Fig. 8's",
+    "fig9_passivity_step": "Fig. 9 (sim): passivity-based PID, 1.57 rad step",
+    "fig10_passivity_sine": "Fig. 10 (sim): passivity-based PID tracking 0.2617 sin(2t)",
+    "fig11_strain_feedback_step": "Fig. 11 (sim): strain feedback, 1.57 rad step",
+}
+
+
+def preset_figure(preset: Preset, output: PresetOutput) -> Figure:
+    """The figure of one preset's output, by its ``figure_kind``."""
+    title = _TITLES.get(preset.name, f"{preset.figure} (sim): {preset.description}")
+    drawers: dict[str, Callable[[], Figure]] = {
+        "bending": lambda: bending_figure(output.result, title),
+        "spectrum": lambda: spectrum_figure(output.extras, title),
+        "step": lambda: step_figure(output.result, title),
+        "tracking": lambda: step_figure(output.result, title),
+        "step_strain": lambda: step_figure(
+            output.result, title, strain_volts=output.extras.get("strain_volts")
+        ),
+    }
+    return drawers[preset.figure_kind]()
+
+
+def write_preset_figure(preset: Preset, output: PresetOutput, path: Path, dpi: int = 110) -> None:
+    """Draw a preset's figure to ``path`` (PNG). The ``plot`` of ``run_preset``."""
+    preset_figure(preset, output).savefig(path, dpi=dpi)
+
+
+def reproduce_preset(
+    name: str, out_dir: str | Path, *, duration: float | None = None
+) -> dict[str, Any]:
+    """Run a paper preset and write ``<name>.json`` and ``<name>.png``; returns its metrics."""
+    return run_preset(name, out_dir, duration=duration, plot=write_preset_figure)

@@ -7,7 +7,14 @@ from pathlib import Path
 
 import pytest
 
-from controlcore.experiments import PRESETS, run_preset, servo_held_hub_frequencies
+from controlcore.experiments import (
+    FIG10_GAINS,
+    PRESETS,
+    SPECS,
+    run_preset,
+    servo_held_hub_frequencies,
+)
+from server.plots import write_preset_figure
 
 
 def test_presets_cover_figures_7_to_11() -> None:
@@ -27,7 +34,7 @@ def test_the_servo_held_hub_explains_the_papers_fft_peaks() -> None:
 
 
 def test_fft_preset_writes_png_and_json_and_finds_the_servo_modes(tmp_path: Path) -> None:
-    metrics = run_preset("fig8_fft", tmp_path, duration=6.0)
+    metrics = run_preset("fig8_fft", tmp_path, duration=6.0, plot=write_preset_figure)
     png, doc = tmp_path / "fig8_fft.png", tmp_path / "fig8_fft.json"
     assert png.stat().st_size > 10_000  # a real plot, not an empty canvas
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -46,3 +53,24 @@ def test_fft_preset_writes_png_and_json_and_finds_the_servo_modes(tmp_path: Path
 def test_unknown_preset_names_the_choices(tmp_path: Path) -> None:
     with pytest.raises(KeyError, match="fig9_passivity_step"):
         run_preset("fig12", tmp_path)
+
+
+def test_presets_write_json_without_a_plotter_and_say_which_rig(tmp_path: Path) -> None:
+    metrics = run_preset("fig11_strain_feedback_step", tmp_path, duration=1.5)
+    assert not (tmp_path / "fig11_strain_feedback_step.png").exists()
+    doc = json.loads((tmp_path / "fig11_strain_feedback_step.json").read_text())
+    assert doc["metrics"] == metrics and "png" not in doc
+    setup = doc["setup"]
+    assert setup["engine"] == "loop" and setup["truth_modes"] == 5 and setup["design_modes"] == 3
+    assert setup["rig"] == {"delay_s": 0.0, "encoder_counts_per_rev": 4096, "gauge_noise_v": 0.0}
+
+
+def test_the_cli_sine_preset_is_fig10s_experiment() -> None:
+    """Issue 14 item 3: `--preset passivity_pid_sine` tracked 0.32 rad for 0.2617 because it
+    ran the default feed-forward (filtered reference, β = 0.5 s: at 2 rad/s half the inertia
+    torque and 90° early) and modal weights 1; Fig. 10 uses the reference's acceleration and
+    weights 3. Both now run SPECS["passivity_pid_sine"]."""
+    spec = SPECS["passivity_pid_sine"]
+    assert spec.controller.gains == FIG10_GAINS
+    assert spec.reference.amplitude == 0.2617
+    assert spec.reference.frequency_hz == pytest.approx(1 / 3.141592653589793)
