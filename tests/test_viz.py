@@ -3,32 +3,32 @@
 from __future__ import annotations
 
 import math
-import socket
 import threading
 import time
 from collections.abc import Iterator
 
-import msgspec
 import numpy as np
 import pytest
-import uvicorn
 import viser
 import websockets
 import websockets.exceptions
 import websockets.sync.client
-import zstandard
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
+from viz_viewers import VISER_PROTOCOL, Viewer, relay_server
 
 from controlcore.model import FlexLinkModel
 from controlcore.params import FlexLinkParams
+from controlcore.ring import SampleRing
 from controlcore.signals import SampleLayout
 from server.viz import (
     BEAM_HEIGHT,
     N_STATIONS,
     TRAIL_SECONDS,
     BeamScene,
+    RingRef,
     SceneColumns,
+    SceneProcess,
     attach_scene,
     beam_faces,
     beam_vertices,
@@ -389,82 +389,7 @@ def test_control_values_are_clamped_and_finite_checked() -> None:
 
 
 # --- real viewers over a real server ------------------------------------------------------------
-VISER_PROTOCOL = f"viser-v{viser.__version__}"
 RELAY_CAP = 4
-
-
-def decode_viser_frame(data: bytes) -> list[dict]:
-    """viser's server → client frame: sizes, zstd msgpack of the messages, raw buffers."""
-    inner_len = int.from_bytes(data[0:8], "little")
-    comp_len = int.from_bytes(data[8:16], "little")
-    inner = zstandard.ZstdDecompressor().decompress(
-        data[16 : 16 + comp_len], max_output_size=inner_len
-    )
-    return msgspec.msgpack.decode(inner)["messages"]
-
-
-class Viewer:
-    """A scripted browser tab on ``WS /viser``: reads viser's messages, sends GUI updates."""
-
-    def __init__(self, base: str) -> None:
-        self.ws = websockets.sync.client.connect(
-            f"{base}/viser",
-            subprotocols=[websockets.Subprotocol(VISER_PROTOCOL)],
-            max_size=None,
-            compression=None,
-            open_timeout=10,
-        )
-        self.seen: list[dict] = []
-        # A browser's first message: its camera. viser makes it a client (connect callbacks,
-        # per-client GUI) only then.
-        camera = {
-            "type": "ViewerCameraMessage",
-            "wxyz": (1.0, 0.0, 0.0, 0.0),
-            "position": (1.0, -1.0, 1.0),
-            "fov": 1.0,
-            "near": 0.01,
-            "far": 100.0,
-            "image_height": 480,
-            "image_width": 640,
-            "look_at": (0.0, 0.0, 0.0),
-            "up_direction": (0.0, 0.0, 1.0),
-        }
-        self.ws.send(msgspec.msgpack.encode(camera))
-
-    def wait_for(self, pred, timeout: float = 10.0) -> dict:
-        """The first message (already seen or arriving within ``timeout``) matching ``pred``."""
-        for m in self.seen:
-            if pred(m):
-                return m
-        deadline = time.monotonic() + timeout
-        while True:
-            data = self.ws.recv(timeout=max(deadline - time.monotonic(), 0.001))
-            for m in decode_viser_frame(data):
-                self.seen.append(m)
-                if pred(m):
-                    return m
-
-    def gui_uuid(self, label: str) -> str:
-        return self.wait_for(lambda m: m.get("props", {}).get("label") == label)["uuid"]
-
-    def send_gui(self, uuid: str, value: object) -> None:
-        msg = {"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": value}}
-        self.ws.send(msgspec.msgpack.encode(msg))
-
-    def echo(self, uuid: str, timeout: float = 10.0) -> dict:
-        """The next GUI update the server sends this viewer for ``uuid``."""
-        start = len(self.seen)
-        deadline = time.monotonic() + timeout
-        while True:
-            for m in self.seen[start:]:
-                if m["type"] == "GuiUpdateMessage" and m["uuid"] == uuid:
-                    return m["updates"]
-            start = len(self.seen)
-            data = self.ws.recv(timeout=max(deadline - time.monotonic(), 0.001))
-            self.seen.extend(decode_viser_frame(data))
-
-    def close(self) -> None:
-        self.ws.close()
 
 
 def wait_until(pred, timeout_s: float, what: str) -> None:
@@ -479,22 +404,8 @@ def wait_until(pred, timeout_s: float, what: str) -> None:
 @pytest.fixture(scope="module")
 def live(scene: BeamScene) -> Iterator[tuple[str, FastAPI]]:
     """A real uvicorn server on loopback with the router, the module's scene and a small cap."""
-    app = FastAPI()
-    app.include_router(router)
-    attach_scene(app, scene, max_relay_clients=RELAY_CAP)
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    sock.listen(64)
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off"))
-    th = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    th.start()
-    wait_until(lambda: server.started, 20.0, "uvicorn to start")
-    try:
-        yield f"ws://127.0.0.1:{sock.getsockname()[1]}", app
-    finally:
-        server.should_exit = True
-        th.join(timeout=10)
-        sock.close()
+    with relay_server(scene, RELAY_CAP) as served:
+        yield served
 
 
 def test_a_viewers_gui_changes_only_its_own_view_and_values_are_clamped(
@@ -570,3 +481,48 @@ def test_the_relay_refuses_viewers_beyond_its_cap_with_1013_and_frees_their_slot
         assert limit.active == 1
     finally:
         again.close()
+
+
+# --- the scene in its own process -----------------------------------------------------------------
+def test_a_scene_process_draws_the_newest_ring_row_and_serves_viewers_through_the_relay(
+    model3: FlexLinkModel,
+) -> None:
+    layout = SampleLayout(n_gauges=3, n_modal=3)
+    ring = SampleRing(64, layout.width, shared=True)
+    try:
+        with SceneProcess(
+            model3, RingRef.of(ring), SceneColumns.from_schema(layout), rate_hz=100.0
+        ) as proc:
+            q = np.array([0.02, -0.004, 0.001])
+            for k in range(5):  # only the newest row is drawn
+                row = np.zeros(layout.width)
+                row[layout.index["t"]] = 10.0 + k
+                row[layout.index["hub_angle"]] = 0.1 * k
+                row[layout.modal_slice] = q
+                ring.append(row)
+            wait_until(lambda: proc.snapshot().t == 14.0, 20.0, "the child to draw the row")
+            snap = proc.snapshot()
+            assert snap.hub_angle == pytest.approx(0.4)
+            w_tip = float(model3.deflection([P.beam_length], q)[0])
+            c, s = math.cos(0.4), math.sin(0.4)
+            expected = [c * P.beam_length - s * w_tip, s * P.beam_length + c * w_tip]
+            np.testing.assert_allclose(snap.tip[:2], expected, atol=1e-12)
+            # The routes serve it like an in-process scene.
+            app = FastAPI()
+            app.include_router(router)
+            attach_scene(app, proc)
+            with TestClient(app) as client:
+                body = client.get("/api/viz").json()
+                assert body["t"] == 14.0 and body["port"] == proc.port
+                with client.websocket_connect("/viser", subprotocols=[VISER_PROTOCOL]) as ws:
+                    assert len(ws.receive_bytes()) > 16
+            two = FlexLinkModel(P, 2)
+            proc.set_model(two)
+            row[layout.index["t"]] = 20.0
+            ring.append(row)
+            wait_until(lambda: proc.snapshot().t == 20.0, 20.0, "a frame with the new model")
+            w2 = float(two.deflection([P.beam_length], q[:2])[0])
+            assert proc.snapshot().tip[1] == pytest.approx(s * P.beam_length + c * w2, abs=1e-12)
+        assert not proc.alive
+    finally:
+        ring.close()  # the owner's close unlinks the segment

@@ -5,6 +5,7 @@
 - ``columns``: where the scene's inputs sit in a ring row, from the sample schema.
 - ``controls``: each viewer's own settings and the server-side check of every GUI value.
 - ``scene``: ``BeamScene``, the viser server, its nodes, per-viewer GUI and the render thread.
+- ``process``: ``SceneProcess``, the same scene in its own process, reading the shared ring.
 - ``relay``: the FastAPI routes (``/api/viz``, ``/viser``) and the websocket relay with its cap.
 """
 
@@ -22,9 +23,11 @@ from .geometry import (
     beam_vertices,
     strain_colors,
 )
+from .process import RingRef, SceneProcess
 from .relay import (
     DEFAULT_MAX_RELAY_CLIENTS,
     RelayLimit,
+    SceneView,
     attach_scene,
     model_summary,
     relay_limit_of,
@@ -42,9 +45,12 @@ __all__ = [
     "BeamGeometry",
     "BeamScene",
     "RelayLimit",
+    "RingRef",
     "SceneColumns",
     "SceneInput",
+    "SceneProcess",
     "SceneSnapshot",
+    "SceneView",
     "ViewerPrefs",
     "attach_scene",
     "beam_faces",

@@ -34,8 +34,9 @@ __all__ = [
 
 FloatArray = npt.NDArray[np.float64]
 
-#: Stations along the beam; 64 segments resolve the third mode (two nodes) smoothly.
-N_STATIONS = 65
+#: Stations along the beam; 32 segments still draw the third mode (two nodes) smoothly, and
+#: every frame sends 4 vertices per station to every viewer (12 B each: 1.6 kB at 33).
+N_STATIONS = 33
 #: Height of the beam's mid-plane above the ground grid [m].
 BEAM_HEIGHT = 0.12
 #: Seconds of tip history drawn as the trail.
@@ -248,7 +249,7 @@ class TipTrail:
         self, arm: float, exaggeration: float
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8]]:
         """Line segments (m-1, 2, 3) and their colours, fading from the background colour
-        (oldest) to the trail colour (newest); one invisible segment while too short."""
+        (oldest point) to the trail colour (newest); one invisible segment while too short."""
         if len(self._points) < 2:
             return np.zeros((1, 2, 3), dtype=np.float32), np.full((1, 2, 3), 255, dtype=np.uint8)
         tr = np.array(self._points)  # (m, 3): t, θ, w_tip
@@ -256,7 +257,13 @@ class TipTrail:
         wk = tr[:, 2] * exaggeration
         pts = np.column_stack([c * arm - s * wk, s * arm + c * wk, np.full(len(tr), BEAM_HEIGHT)])
         segments = np.stack([pts[:-1], pts[1:]], axis=1).astype(np.float32)
-        age = np.clip((tr[-1, 0] - tr[:, 0]) / self.seconds, 0.0, 1.0)
+        return segments, self._fade(len(tr))
+
+    @staticmethod
+    def _fade(m: int) -> npt.NDArray[np.uint8]:
+        # By position, newest last, not by age: the colours then stay the same from frame to
+        # frame (viser sends an unchanged array to no one) and change only with the count.
+        age = np.linspace(1.0, 0.0, m)
         colors = _TRAIL_COLOR[None, :] + (_BACKGROUND - _TRAIL_COLOR)[None, :] * age[:, None] ** 0.7
         seg_colors = np.stack([colors[:-1], colors[1:]], axis=1)
-        return segments, np.round(seg_colors).astype(np.uint8)
+        return np.round(seg_colors).astype(np.uint8)

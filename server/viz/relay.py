@@ -5,11 +5,12 @@
 from viser's own HTTP server) and ``WS /viser`` (the URL viser's client derives from
 ``/viser/``), relayed to viser's websocket with the ``viser-v<version>`` subprotocol.
 
-The app holds its scene and the relay's client cap in one typed place: ``attach_scene(app,
-scene, max_relay_clients=...)`` stores them, ``scene_of(app)`` reads the scene back. A browser
-beyond the cap is accepted and closed at once with 1013 "too many clients" (a close with a
-reason, not a bare HTTP 403); a relay that ends for any reason releases its slot, its upstream
-connection (so viser drops that client's state) and its tasks.
+The scene is a ``BeamScene`` in this process or a ``SceneProcess`` (the same scene in its own
+process, fed from the shared ring). The app holds it and the relay's client cap in one typed
+place: ``attach_scene(app, scene, max_relay_clients=...)`` stores them, ``scene_of(app)`` reads
+the scene back. A browser beyond the cap is accepted and closed at once with 1013 "too many
+clients" (a close with a reason, not a bare HTTP 403); a relay that ends for any reason releases
+its slot, its upstream connection (so viser drops that client's state) and its tasks.
 """
 
 from __future__ import annotations
@@ -33,11 +34,16 @@ from starlette.websockets import WebSocketDisconnect, WebSocketState
 from controlcore.estimation import GaugeDecoupler
 from controlcore.model import FlexLinkModel
 
+from .process import SceneProcess
 from .scene import BeamScene
+
+#: What the routes serve: the scene in this process, or in its own.
+SceneView = BeamScene | SceneProcess
 
 __all__ = [
     "DEFAULT_MAX_RELAY_CLIENTS",
     "RelayLimit",
+    "SceneView",
     "attach_scene",
     "scene_of",
     "relay_limit_of",
@@ -104,13 +110,13 @@ class RelayLimit:
 
 @dataclass(frozen=True)
 class _VizState:
-    scene: BeamScene | None
+    scene: SceneView | None
     limit: RelayLimit
 
 
 def attach_scene(
     app: FastAPI,
-    scene: BeamScene | None,
+    scene: SceneView | None,
     *,
     max_relay_clients: int = DEFAULT_MAX_RELAY_CLIENTS,
 ) -> None:
@@ -125,13 +131,13 @@ def _state(app: Any) -> _VizState:
         return st
     # An app that set ``app.state.viz`` itself (before attach_scene existed): adopt it once.
     legacy = getattr(app.state, "viz", None)
-    st = _VizState(legacy if isinstance(legacy, BeamScene) else None, RelayLimit())
+    st = _VizState(legacy if isinstance(legacy, BeamScene | SceneProcess) else None, RelayLimit())
     if st.scene is not None:
         app.state.viz_state = st
     return st
 
 
-def scene_of(app: Any) -> BeamScene | None:
+def scene_of(app: Any) -> SceneView | None:
     """The app's scene, or None when it has none."""
     return _state(app).scene
 
@@ -165,7 +171,7 @@ def model_summary(model: FlexLinkModel, points: int = 101) -> dict[str, Any]:
 router = APIRouter(tags=["3d view"])
 
 
-def _scene_or_503(app: Any) -> BeamScene:
+def _scene_or_503(app: Any) -> SceneView:
     scene = scene_of(app)
     if scene is None:
         raise HTTPException(status_code=503, detail="the 3D view is not running")
