@@ -4,7 +4,9 @@ Public names (a contract that scripts, the server and the CLI rely on):
 
 - ``FlexLinkParams`` (SI parameters, ``.paper()``), ``FlexLinkModel`` (coupled model),
   ``ClampedFreeModes``
-- ``Plant``, ``BatchPlant`` (exact ZOH), ``simulate`` → ``SimResult``
+- ``Plant``, ``BatchPlant`` (exact ZOH), ``simulate`` → ``SimResult`` (the fast engine)
+- experiments: ``ExperimentSpec``, ``run_experiment`` → ``RunResult``; the simulated rig
+  ``SimRig``, ``SimRigConfig``; ``ControllerChoice``
 - ``Encoder``, ``StrainGauges``, ``GaugeDecoupler``, ``Estimator``
 - ``make_controller``, ``Controller``, ``controller_classes``
 - references: ``Step``, ``Ramp``, ``Trapezoid``, ``Sine``, ``Square``, ``Chirp``,
@@ -16,7 +18,9 @@ Public names (a contract that scripts, the server and the CLI rely on):
 from __future__ import annotations
 
 from .controllers import Controller, controller_classes, make_controller
+from .controllers.choice import ControllerChoice
 from .estimation import Estimator, GaugeDecoupler, SingularPlacementError, optimal_gauge_positions
+from .experiment import ExperimentSpec, RunResult, run_experiment
 from .loop import ControlLoop, LoopCommandError
 from .loop_process import LoopProcess
 from .model import FlexLinkModel
@@ -37,6 +41,7 @@ from .references import (
 from .safety import Mode, SafetyLimits, Supervisor
 from .sensors import Encoder, StrainGauges
 from .signals import Measurement, Reading, RefSample
+from .simrig import SimRig, SimRigConfig
 from .simulate import SimResult, simulate
 
 __version__ = "0.1.0"
@@ -47,8 +52,10 @@ __all__ = [
     "ClampedFreeModes",
     "ControlLoop",
     "Controller",
+    "ControllerChoice",
     "Encoder",
     "Estimator",
+    "ExperimentSpec",
     "FlexLinkModel",
     "FlexLinkParams",
     "GaugeDecoupler",
@@ -61,9 +68,12 @@ __all__ = [
     "Ramp",
     "Reading",
     "RefSample",
+    "RunResult",
     "SafetyLimits",
     "Sampled",
     "SimResult",
+    "SimRig",
+    "SimRigConfig",
     "Sine",
     "SingularPlacementError",
     "Square",
@@ -75,5 +85,6 @@ __all__ = [
     "make_controller",
     "make_reference",
     "optimal_gauge_positions",
+    "run_experiment",
     "simulate",
 ]

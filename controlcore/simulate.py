@@ -15,6 +15,11 @@ Two paths compute the same thing:
   against the general path sample by sample.
 - With ``gauge_noise_v``/``adc=True`` the general path runs the sensor models and
   ``controlcore.estimation.Estimator`` each step.
+
+This is the *fast engine* of ``controlcore.experiment.run_experiment(spec, engine="fast")``:
+no supervisor, an ideal actuator (no transport delay, backlash, friction or motor). The loop
+engine (the real ``ControlLoop`` on a ``SimRig``) models those;
+``tests/controlcore/test_experiment.py`` checks the two engines against each other.
 """
 
 from __future__ import annotations

@@ -24,6 +24,17 @@ def test_fast_path_equals_the_general_path_sample_by_sample() -> None:
     np.testing.assert_allclose(fast.tip_deflection, general.tip_deflection, atol=1e-7)
     np.testing.assert_allclose(fast.modal_estimate, general.modal_estimate, atol=1e-7)
     np.testing.assert_allclose(fast.torque, general.torque, atol=1e-5)
+    # what the controller saw, logged by both paths
+    np.testing.assert_allclose(fast.hub_rate_estimate, general.hub_rate_estimate, atol=1e-7)
+    np.testing.assert_allclose(
+        fast.root_moment_estimate, general.root_moment_estimate, rtol=1e-6, atol=1e-6
+    )
+    np.testing.assert_allclose(fast.torque_requested, general.torque_requested, atol=1e-5)
+    assert fast.hub_rate_estimate.shape == fast.t.shape
+    # requested torque is the law before saturation: kp·1.57 = 4.71 N·m against a 2 N·m cap
+    capped = simulate(model, _strain_pd, None, 0.05, torque_limit=2.0)
+    assert capped.torque_requested[0] == pytest.approx(4.71)
+    assert capped.torque[0] == 2.0
 
 
 def test_constant_torque_spins_the_rigid_body() -> None:
