@@ -72,8 +72,15 @@ def test_lease_conflict_heartbeat_expiry_and_revoke(server: LiveServer) -> None:
     assert r.status_code == 403
     # A wrong "lecturer" cannot revoke; the lecturer can.
     assert HTTP.delete(url + "/api/lease", headers=bearer("not-the-lecturer")).status_code == 403
+    # Non-ASCII tokens compare as bytes: refused like any wrong token, never a 500.
+    raw = {"Authorization": "Bearer ünïcode☃".encode()}
+    assert HTTP.delete(url + "/api/lease", headers=raw).status_code == 403
+    assert HTTP.post(url + "/api/lease", json={"name": "eve"}, headers=raw).status_code == 409
+    r = HTTP.put(url + "/api/reference", json={"kind": "step", "amplitude": 0.1}, headers=raw)
+    assert r.status_code == 403
     r = HTTP.delete(url + "/api/lease", headers=bearer(LECTURER_TOKEN))
-    assert r.status_code == 200 and r.json()["holder"] == "bob"
+    assert r.status_code == 200 and r.json()["released"] == "bob"
+    assert r.json()["held"] is False and r.json()["holder"] is None
     assert HTTP.post(url + "/api/lease/heartbeat", headers=bearer(token_b)).status_code == 403
     # The holder can give it back.
     c = acquire(url, "carol").json()["token"]
@@ -164,6 +171,7 @@ def test_restart_keeps_runs(server: LiveServer, data_dir: Path) -> None:
         op.wait_for_run(done_id)
         meta = HTTP.get(f"{url}/api/runs/{done_id}").json()
         csv = HTTP.get(f"{url}/api/runs/{done_id}/data.csv").text
+        op.reset()  # a stall on a loaded machine may have faulted the first run
         cut_id = op.run().run_id
         time.sleep(0.3)  # record something before the crash
         server.proc.send_signal(signal.SIGKILL)

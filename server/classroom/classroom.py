@@ -1,0 +1,123 @@
+"""``Classroom``: the class queue wired to a running lab — its database, its slot timer, the
+rig's stop and home at each slot's end, the run hook, and change notices for long polls.
+
+Built after ``Lab.start()`` in the app's lifespan (``with_classroom`` does it for an app that
+does not yet), closed before ``Lab.close()``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from typing import Any
+
+from ..db import default_url, make_engine, migrate
+from .queue import Action, ClassQueue
+from .settings import ClassSettings
+from .sql_store import SqlStore
+from .timer import SlotTimer
+
+__all__ = ["Classroom"]
+
+log = logging.getLogger("flexlab.classroom")
+
+
+class Classroom:
+    """The queue of ``lab.lease.queue`` made persistent and timed."""
+
+    def __init__(self, lab: Any, settings: ClassSettings | None = None) -> None:
+        self.lab = lab
+        self.settings = settings if settings is not None else ClassSettings()
+        self.queue: ClassQueue = lab.lease.queue
+        self.queue.config = self.settings.queue_config(lab.lease.ttl_s)
+        data_dir = getattr(getattr(lab, "settings", None), "data_dir", self.settings.data_dir)
+        self.url = self.settings.database_url or default_url(data_dir)
+        self.engine = make_engine(self.url)
+        migrate(self.engine)
+        self.store = SqlStore(self.engine, self.settings.rig_id)
+        self.queue.attach_store(self.store)
+        self.timer = SlotTimer(self.queue, self.act)
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._event: asyncio.Event | None = None
+        self._hook_runs()
+
+    # --- lifecycle -----------------------------------------------------------------------
+    def start(self, loop: asyncio.AbstractEventLoop | None = None) -> None:
+        """Start the slot timer; change notices go to ``loop`` (default: the running one)."""
+        self._loop = loop or asyncio.get_running_loop()
+        self._event = asyncio.Event()
+        self.queue.listeners.append(self._on_change)
+        self.timer.start()
+
+    def close(self) -> None:
+        self.timer.close()
+        try:
+            self.queue.listeners.remove(self._on_change)
+        except ValueError:
+            pass
+        self.engine.dispose()
+
+    # --- the rig -------------------------------------------------------------------------
+    def act(self, action: Action) -> None:
+        """Make the rig safe for the next person: stop a run, then home it (where the lab can).
+
+        The handover gap runs meanwhile; an e-stop stays available to everyone throughout.
+        """
+        lab = self.lab
+        try:
+            if lab.mode() == "RUNNING":
+                lab.stop()
+        except Exception:  # noqa: BLE001 - the run may have ended by itself meanwhile
+            log.exception("stopping the run at the end of a slot failed")
+        home = getattr(lab, "home", None)
+        if action.home and callable(home):
+            try:
+                home()
+            except Exception:  # noqa: BLE001 - a rig that cannot home stays stopped
+                log.exception("homing the rig at the end of a slot failed")
+        log.info(
+            "slot ended (%s): rig stopped%s",
+            action.reason,
+            " and homed" if action.home and callable(home) else "",
+        )
+
+    def on_run_started(self, run_id: int, operator: str | None) -> None:
+        """File a run under the slot in progress (the lab calls this as a run starts)."""
+        self.queue.note_run(run_id, operator)
+
+    def _hook_runs(self) -> None:
+        listeners = getattr(self.lab, "run_listeners", None)
+        if isinstance(listeners, list):
+            listeners.append(self.on_run_started)
+            return
+        # Until the lab calls run listeners itself: wrap this lab's run (instance only).
+        original = self.lab.run
+
+        def run(duration_s: float | None, operator: str | None = None) -> dict[str, Any]:
+            out = original(duration_s, operator)
+            if out.get("run_id") is not None:
+                self.on_run_started(int(out["run_id"]), operator)
+            return out
+
+        self.lab.run = run
+
+    # --- change notices ------------------------------------------------------------------
+    def _on_change(self) -> None:
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            loop.call_soon_threadsafe(self._fire)
+
+    def _fire(self) -> None:
+        event, self._event = self._event, asyncio.Event()
+        if event is not None:
+            event.set()
+
+    async def wait_change(self, since: int, timeout_s: float) -> None:
+        """Return once the queue's version differs from ``since``, or after ``timeout_s``."""
+        event = self._event
+        if event is None or self.queue.version != since or timeout_s <= 0:
+            return
+        try:
+            await asyncio.wait_for(event.wait(), timeout_s)
+        except TimeoutError:
+            pass

@@ -1,0 +1,1 @@
+"""Alembic migrations of the lab database (applied by ``server.db.migrate``)."""
