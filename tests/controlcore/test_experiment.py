@@ -204,3 +204,28 @@ def test_run_metrics_of_a_short_record_do_not_raise() -> None:
     rec = RunResult.from_rows(["t", "hub_angle"], np.array([[0.0, 0.0]]), reference=STEP)
     assert rec.metrics == {"n_samples": 1}
     assert run_metrics(rec) == {"n_samples": 1}
+
+
+def test_with_gauge_noise_both_engines_run_the_same_sensor_chain_bit_for_bit() -> None:
+    """With noise the fast engine takes simulate's general path: the same StrainGauges (seeded
+    alike, 16-bit ADC), Estimator and law as the loop on the SimRig, so every sample is equal;
+    another seed gives other noise and another torque."""
+    spec = _spec(duration_s=0.5, rig={"gauge_noise_v": 0.005}, seed=7)
+    loop, fast = run_experiment(spec), run_experiment(spec, engine="fast")
+    for name in ("hub_angle", "strain_0", "torque", "true_tip_angle"):
+        np.testing.assert_array_equal(loop[name], fast[name])
+    other = run_experiment({**spec, "seed": 8}, engine="fast")
+    assert np.max(np.abs(other["torque"] - fast["torque"])) > 1e-3
+
+
+def test_controlcore_imports_no_plotting_hw_or_server() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, controlcore, controlcore.experiment, controlcore.experiments; "
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in "
+        "('matplotlib', 'hw', 'server')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
