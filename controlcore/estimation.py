@@ -101,6 +101,9 @@ class FilteredDerivative:
     """Tustin discretisation of s/(s/ω_c + 1), vectorised: a differentiator rolled off at ω_c.
 
     ``reset(x0)`` primes it so that the first output is 0 (no kick from the initial value).
+    ``update(x, h)`` takes the measured interval h [s] since the previous sample: the
+    coefficients a(h) = (2τ−h)/(2τ+h), b(h) = 2/(2τ+h), τ = 1/ω_c, are those of the nominal dt
+    unless h differs from it (a late or stalled reading), so a stall is not read as motion.
     """
 
     def __init__(self, dt: float, cutoff_rad_s: float, size: int) -> None:
@@ -109,19 +112,34 @@ class FilteredDerivative:
         if not (cutoff_rad_s > 0 and math.isfinite(cutoff_rad_s)):
             raise ValueError(f"cutoff_rad_s must be > 0, got {cutoff_rad_s}")
         tau = 1.0 / cutoff_rad_s
+        self.dt = float(dt)
+        self.tau = tau
         self.b = 2.0 / (2.0 * tau + dt)
         self.a = (2.0 * tau - dt) / (2.0 * tau + dt)
         self.prev = np.zeros(size)
         self.out = np.zeros(size)
 
+    def coefficients(self, h: float) -> tuple[float, float]:
+        """(a, b) of the Tustin step over an interval h [s]."""
+        if abs(h - self.dt) <= 1e-9 * self.dt + 1e-12:
+            return self.a, self.b
+        return (2.0 * self.tau - h) / (2.0 * self.tau + h), 2.0 / (2.0 * self.tau + h)
+
     def reset(self, x0: npt.ArrayLike | None = None) -> None:
         self.prev[:] = 0.0 if x0 is None else x0
         self.out[:] = 0.0
 
-    def update(self, x: FloatArray) -> FloatArray:
-        """Real-time path: returns the derivative estimate (a view, overwritten next call)."""
-        self.out *= self.a
-        self.out += self.b * (x - self.prev)
+    def update(self, x: FloatArray, h: float | None = None) -> FloatArray:
+        """Real-time path: the derivative estimate (a view, overwritten next call).
+
+        ``h`` [s] is the interval since the previous sample (None: the nominal dt); h <= 0 (a
+        repeated reading) leaves the estimate unchanged.
+        """
+        if h is not None and h <= 0.0:
+            return self.out
+        a, b = (self.a, self.b) if h is None else self.coefficients(h)
+        self.out *= a
+        self.out += b * (x - self.prev)
         self.prev[:] = x
         return self.out
 
@@ -131,6 +149,7 @@ class Estimator:
 
     Uses only what the rig senses (encoder angle, gauge strains). The root moment and tip
     deflection come from the modal estimate. The Measurement is updated in place and returned.
+    Rates use the measured interval between readings (``Reading.t``), not the nominal dt.
     """
 
     def __init__(
@@ -160,6 +179,7 @@ class Estimator:
         self.modal_rate_filter = FilteredDerivative(dt, modal_rate_cutoff_rad_s, n)
         self._theta_prev = 0.0
         self._rate = 0.0
+        self._t_prev = 0.0
         self.measurement = Measurement(
             strains=np.zeros(self.decoupler.positions.size),
             modal=np.zeros(n),
@@ -190,18 +210,70 @@ class Estimator:
         if not self._primed:
             self._theta_prev = theta
             self._rate = 0.0
+            self._t_prev = reading.t - self.dt
             self.modal_rate_filter.reset(q)
             self._primed = True
-        # Scalar Tustin differentiator in plain floats (cheaper than a 1-element array).
-        self._rate = hub.a * self._rate + hub.b * (theta - self._theta_prev)
-        self._theta_prev = theta
+        h = reading.t - self._t_prev
+        if h > 0.0:
+            # Scalar Tustin differentiator in plain floats (cheaper than a 1-element array),
+            # over the measured interval: a late reading is not read as a fast move.
+            a, b = hub.coefficients(h)
+            self._rate = a * self._rate + b * (theta - self._theta_prev)
+            self._theta_prev = theta
+            self._t_prev = reading.t
+            m.modal_rate[:] = self.modal_rate_filter.update(q, h)
         m.hub_angle = theta
         m.hub_rate = self._rate
         m.strains[:] = strains
         m.modal[:] = q
-        m.modal_rate[:] = self.modal_rate_filter.update(q)
         tip = float(self.tip_row @ q)
         m.tip_deflection = tip
         m.tip_angle = theta + tip / self._arm
         m.root_moment = float(self.moment_row @ q)
         return m
+
+    #: outputs of ``linear_form`` (the Measurement fields a law reads, in order)
+    def linear_outputs(self) -> tuple[str, ...]:
+        n, ng = self.n_modal, self.decoupler.positions.size
+        return (
+            "hub_angle",
+            "hub_rate",
+            *(f"modal_{i}" for i in range(n)),
+            *(f"modal_rate_{i}" for i in range(n)),
+            "tip_deflection",
+            "root_moment",
+            *(f"strain_{j}" for j in range(ng)),
+        )
+
+    def linear_form(self):
+        """This estimator at the nominal dt as a discrete state space (θ, ε…, θ_d) → outputs.
+
+        States: (θ̇[k−1], θ[k−1], q̂̇[k−1], q̂[k−1]) of the two Tustin differentiators; θ_d is
+        carried for the law downstream and not used here. Outputs: ``linear_outputs()``.
+        """
+        from .controllers.linear import LinearForm, input_names
+
+        n, ng = self.n_modal, self.decoupler.positions.size
+        E = self._E  # q̂ = E ε
+        ah, bh = self.hub_rate_filter.a, self.hub_rate_filter.b
+        am, bm = self.modal_rate_filter.a, self.modal_rate_filter.b
+        nz, nu = 2 + 2 * n, 2 + ng
+        A, B = np.zeros((nz, nz)), np.zeros((nz, nu))
+        outs = self.linear_outputs()
+        C, D = np.zeros((len(outs), nz)), np.zeros((len(outs), nu))
+        # hub rate: r[k] = a r[k-1] − b θ[k-1] + b θ[k]
+        A[0, 0], A[0, 1], B[0, 0] = ah, -bh, bh
+        B[1, 0] = 1.0
+        C[1, 0], C[1, 1], D[1, 0] = ah, -bh, bh
+        D[0, 0] = 1.0
+        iv, iq = slice(2, 2 + n), slice(2 + n, 2 + 2 * n)
+        eye = np.eye(n)
+        A[iv, iv], A[iv, iq], B[iv, 1 : 1 + ng] = am * eye, -bm * eye, bm * E
+        B[iq, 1 : 1 + ng] = E
+        D[2 : 2 + n, 1 : 1 + ng] = E
+        C[2 + n : 2 + 2 * n, iv], C[2 + n : 2 + 2 * n, iq] = am * eye, -bm * eye
+        D[2 + n : 2 + 2 * n, 1 : 1 + ng] = bm * E
+        D[2 + 2 * n, 1 : 1 + ng] = self.tip_row @ E
+        D[3 + 2 * n, 1 : 1 + ng] = self.moment_row @ E
+        D[4 + 2 * n :, 1 : 1 + ng] = np.eye(ng)
+        return LinearForm(A, B, C, D, input_names(ng), outs)

@@ -5,13 +5,16 @@ name                law
 =================== ===========================================================================
 ``open_loop``       torque profile (constant, pulse, chirp, multisine) for identification
 ``joint_pd``        PD on the hub angle: the rigid-body baseline
-``strain_feedback`` PD + root bending-moment feedback g·M₀ (stable for g > −1); paper's (27)
+``strain_feedback`` PD + root bending-moment feedback g·M₀ (fed by the delay observer); (27)
 ``passivity_pid``   passive compensator on y_MIR + outer PID on the tip-angle proxy
 ``lqr``             discrete LQR on the modal model + Kalman filter on encoder and gauges
 =================== ===========================================================================
 
-``make_controller(name, model=..., dt=..., **gains)`` builds one with validated gains;
-``gain_schemas()`` describes every gain model for the server and the web form.
+``make_controller(name, model=..., dt=..., delay_s=..., **gains)`` builds one with validated
+gains; ``gain_schemas()`` describes every gain model for the server and the web form, with the
+named presets (``"paper"``: the paper's delay-free gains, for comparison); ``preset_gains``
+gives a preset's full gain set. Model-based estimates (``observer.DelayObserver``) predict over
+the rig's transport delay ``delay_s``; ``Controller.linear_form()`` feeds ``controlcore.margins``.
 """
 
 from __future__ import annotations
@@ -45,16 +48,29 @@ __all__ = [
     "mir_rate_residues",
     "LQR",
     "LQRGains",
+    "preset_gains",
 ]
 
 
 def gain_schemas() -> dict[str, dict[str, Any]]:
-    """Name → {"description": str, "schema": JSON schema of its Gains, "defaults": dict}."""
+    """Name → {"description", "schema" (JSON schema of its Gains), "defaults", "presets"}.
+
+    ``presets``: preset name → the full, validated gain set (JSON-ready).
+    """
     out: dict[str, dict[str, Any]] = {}
     for name, cls in sorted(controller_classes().items()):
         out[name] = {
             "description": cls.description,
             "schema": cls.Gains.model_json_schema(),
             "defaults": cls.Gains().model_dump(mode="json"),
+            "presets": {p: preset_gains(name, p) for p in cls.PRESETS},
         }
     return out
+
+
+def preset_gains(name: str, preset: str) -> dict[str, Any]:
+    """The full gain set of a named preset of controller ``name`` (JSON-ready)."""
+    cls = controller_classes()[name]
+    if preset not in cls.PRESETS:
+        raise KeyError(f"{name} has no preset {preset!r}; choose from {sorted(cls.PRESETS)}")
+    return cls.Gains.model_validate(cls.PRESETS[preset]).model_dump(mode="json")

@@ -10,6 +10,12 @@ Contract:
 - ``set_gains(**changes)`` validates and stores new gains; they take effect at the next
   ``update`` (a cycle boundary), keeping the controller's internal states.
 - ``reset()`` clears internal states (integrators, filters).
+- ``delay_s`` [s] is the rig's known command-to-torque transport delay
+  (``Capabilities.transport_delay_s``); model-based estimators predict over it.
+- Rates and integrals use the measured interval between readings (``Measurement.t``), never
+  the nominal ``dt`` alone.
+- ``linear_form()`` returns the law linearised about a set-point as a discrete state space
+  from (θ, ε…, θ_d) to τ (``controlcore.controllers.linear``), for ``controlcore.margins``.
 - ``bumpless_from(measurement, reference, torque)`` prepares the internal states so that the
   first output after a switch equals ``torque`` as far as the law allows (filters start from
   the measurement; the difference is absorbed by an integrator or by a ``TransferOffset`` that
@@ -28,6 +34,7 @@ from pydantic import BaseModel, ConfigDict
 
 from ..model import FlexLinkModel
 from ..signals import Measurement, RefSample
+from .linear import LinearForm
 
 __all__ = [
     "Gains",
@@ -49,12 +56,24 @@ class Controller(abc.ABC):
     name: ClassVar[str]
     description: ClassVar[str]
     Gains: ClassVar[type[Gains]]
+    #: Named gain sets (changes from the defaults), e.g. "paper": the paper-faithful gains.
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
 
-    def __init__(self, model: FlexLinkModel, dt: float = 1e-3, gains: Gains | None = None) -> None:
+    def __init__(
+        self,
+        model: FlexLinkModel,
+        dt: float = 1e-3,
+        gains: Gains | None = None,
+        *,
+        delay_s: float = 0.0,
+    ) -> None:
         if not dt > 0:
             raise ValueError(f"dt must be > 0, got {dt}")
+        if not (math.isfinite(delay_s) and 0.0 <= delay_s <= 0.1):
+            raise ValueError(f"delay_s must be in [0, 0.1] s, got {delay_s}")
         self.model = model
         self.dt = float(dt)
+        self.delay_s = float(delay_s)
         self.gains = gains if gains is not None else self.Gains()
         self._apply_gains()
         self.reset()
@@ -99,6 +118,29 @@ class Controller(abc.ABC):
 
     def bumpless_from(self, m: Measurement, ref: RefSample, torque: float) -> None:  # noqa: B027
         """Prepare states so the next output continues from ``torque``; default: nothing."""
+
+    def linear_form(self, estimator: Any = None) -> LinearForm:
+        """The law linearised about a set-point: (θ, ε…, θ_d) → τ, one period per step.
+
+        ``estimator`` is the loop's ``controlcore.estimation.Estimator`` whose Measurement the
+        law reads (default: one with the default filters at this dt); laws fed only by the
+        encoder and gauges ignore it.
+        """
+        raise NotImplementedError(f"{self.name} has no linear form")
+
+    def _estimator(self, estimator: Any = None) -> Any:
+        if estimator is not None:
+            return estimator
+        from ..estimation import Estimator
+
+        return Estimator(self.model, self.dt)
+
+    def _interval(self, t: float) -> float:
+        """Seconds since the previous update's reading (dt on the first one or a repeat)."""
+        prev = self._t_prev
+        self._t_prev = t
+        h = t - prev
+        return h if 0.0 < h < 1.0 else self.dt
 
 
 class TransferOffset:
@@ -152,11 +194,13 @@ def make_controller(
     *,
     model: FlexLinkModel | None = None,
     dt: float = 1e-3,
+    delay_s: float = 0.0,
     **gains: Any,
 ) -> Controller:
     """Build a registered controller by name with validated gains.
 
-    ``model`` defaults to the paper rig with 3 modes (what the rig's estimator can see).
+    ``model`` defaults to the paper rig with 3 modes (what the rig's estimator can see);
+    ``delay_s`` [s] is the rig's transport delay.
     Raises ``KeyError`` for an unknown name and ``pydantic.ValidationError`` for bad gains.
     """
     try:
@@ -164,4 +208,4 @@ def make_controller(
     except KeyError:
         raise KeyError(f"unknown controller {name!r}; choose from {sorted(_REGISTRY)}") from None
     model = model if model is not None else FlexLinkModel()
-    return cls(model, dt, cls.Gains.model_validate(gains))
+    return cls(model, dt, cls.Gains.model_validate(gains), delay_s=delay_s)

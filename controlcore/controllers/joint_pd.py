@@ -10,12 +10,14 @@ kd = 0.6 N·m·s/rad) give about the same rigid-body bandwidth as the passivity 
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import Any, ClassVar
 
+import numpy as np
 from pydantic import Field
 
 from ..signals import Measurement, RefSample
 from .base import Controller, Gains, TransferOffset, register
+from .linear import LinearForm, series, static_form
 
 __all__ = ["JointPD", "JointPDGains"]
 
@@ -53,3 +55,15 @@ class JointPD(Controller):
     def bumpless_from(self, m: Measurement, ref: RefSample, torque: float) -> None:
         """Start from ``torque`` and decay onto the PD law (time constant 0.2 s)."""
         self._offset.arm(torque - self.law(m, ref))
+
+    def linear_form(self, estimator: Any = None) -> LinearForm:
+        """(θ, ε…, θ_d) → τ: the estimator's Tustin rate and the PD law."""
+        est = self._estimator(estimator)
+        outs = est.linear_outputs()
+        law = np.zeros(len(outs) + 1)
+        law[outs.index("hub_angle")] = -self._kp
+        law[outs.index("hub_rate")] = -self._kd
+        law[-1] = self._kp
+        return series(
+            est.linear_form(), static_form(law, (*outs, "reference"), ("torque",)), passthrough=1
+        )

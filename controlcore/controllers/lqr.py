@@ -28,17 +28,21 @@ Defaults q_theta = 8, q_modes = 1e3, q_rates = 0.4, r = 1 (K_θ ≈ 2.3 N·m/rad
 (5-mode truth, 1 kHz, 4096-count encoder) a 1.57 rad step settles (2 %) in 0.95 s with 0.9 %
 overshoot and 100 mm peak tip deflection, against 1.04 s and 112 mm for the default joint PD.
 
-Real-time path: the filter's correction x̂ = [I − LC | L]·[x̄; y], the control law, and the
-prediction x̄⁺ = [Φ | Γ]·[x̂; τ] with the torque actually commanded (saturated at the rig's
-limit, as the actuator does): three small matrix products, no allocation. It only uses
+The filter is ``observer.DelayObserver`` (shared with strain feedback and the passivity PID):
+with the rig's transport delay ``delay_s`` it runs on the sampled plant with its delay line
+and the regulator acts on the state predicted to the instant the torque lands.
+
+Real-time path: the filter's correction, the prediction to the landing instant, the control
+law, and the filter's prediction with the torque actually commanded (saturated at the rig's
+limit, as the actuator does): four small matrix products, no allocation. It only uses
 Measurement.hub_angle and Measurement.strains (and, for a bumpless start, the estimator's
-rates).
+rates). The integrator integrates over the measured interval between readings.
 """
 
 from __future__ import annotations
 
 import math
-from typing import ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -49,6 +53,8 @@ from ..model import FlexLinkModel
 from ..plant import discretize
 from ..signals import Measurement, RefSample
 from .base import Controller, Gains, TransferOffset, register
+from .linear import LinearForm, input_names, static_form
+from .observer import DelayObserver, ObserverNoise
 
 __all__ = ["LQR", "LQRGains", "lqr_closed_loop"]
 
@@ -107,7 +113,7 @@ class LQR(Controller):
     name: ClassVar[str] = "lqr"
     description: ClassVar[str] = (
         "discrete LQR on the modal model with integral action and a Kalman filter "
-        "fusing encoder and gauges"
+        "fusing encoder and gauges, predicted over the rig's transport delay"
     )
     Gains: ClassVar[type[Gains]] = LQRGains
 
@@ -141,59 +147,34 @@ class LQR(Controller):
             K = _dlqr(Phi, Gam, Q, np.array([[g.r]]))
             self._K = K[0].copy()
             self._kz = 0.0
-        # --- Kalman filter --------------------------------------------------------------
-        C = np.vstack([model.output_matrix("hub_angle"), model.output_matrix("strain")])
-        n_meas = C.shape[0]
-        enc = (
-            g.encoder_noise if g.encoder_noise is not None else p.encoder_resolution / math.sqrt(12)
+        # --- Kalman filter (shared observer, with the rig's delay) ------------------------
+        noise = ObserverNoise(
+            torque_noise=g.torque_noise,
+            modal_noise=g.modal_noise,
+            encoder_noise=g.encoder_noise,
+            strain_noise=g.strain_noise,
         )
-        Rn = np.diag([enc**2] + [g.strain_noise**2] * (n_meas - 1))
-        Qn = g.torque_noise**2 * (Gam @ Gam.T)
-        Qn[n + 2 :, n + 2 :] += np.eye(n) * g.modal_noise**2
-        Qn += np.eye(ns) * 1e-16  # keeps the DARE well posed when noises are tiny
-        Pf = scipy.linalg.solve_discrete_are(Phi.T, C.T, Qn, Rn)
-        self._L = Pf @ C.T @ np.linalg.inv(C @ Pf @ C.T + Rn)
-        self._Phi, self._gam = Phi, Gam[:, 0].copy()
-        self._C = C
-        self._IminusLC = np.eye(ns) - self._L @ C
+        previous = getattr(self, "_observer", None)
+        self._observer = DelayObserver(model, dt, self.delay_s, noise)
+        self._observer.adopt_state(previous)  # a gain change keeps the running estimate
         self._n = n
         self._ns = ns
-        self._n_meas = n_meas
+        self._n_meas = self._observer.n_meas
         self._jt = float(model.M[0, 0])
         self._br = p.hub_friction
         self._limit = p.torque_limit
-        self._strain_pinv = np.linalg.pinv(C[1:, 1 : n + 1])  # q from strains, for priming
         self._rate_idx = n + 1
-        # Real-time products in one call each: x̂ = [I−LC | L]·[x̄; y], x̄⁺ = [Φ | γ]·[x̂; τ].
-        self._corr_mat = np.hstack([self._IminusLC, self._L])
-        self._pred_mat = np.hstack([Phi, Gam])
+
+    @property
+    def _xy(self) -> FloatArray:
+        """The filter's running buffer [x̄; y] (kept across gain changes)."""
+        return self._observer.state.xy
 
     def reset(self) -> None:
-        ns = self._ns
-        self._xy = np.zeros(ns + self._n_meas)  # [x̄[k|k−1]; y[k]]
-        self._xbar = self._xy[:ns]  # predicted state (a view)
-        self._y = self._xy[ns:]  # measurement (a view)
-        self._xt = np.zeros(ns + 1)  # [x̂[k|k]; τ[k]]
-        self._xhat = self._xt[:ns]  # corrected state (a view)
+        self._observer.reset()
         self._z = 0.0  # [rad s] integral of the angle error
-        self._primed = False
+        self._t_prev = math.nan
         self._offset = TransferOffset(self.dt)
-
-    def _prime(self, m: Measurement) -> None:
-        """Start the filter at the measured angle and gauge-decoupled q, at rest."""
-        n = self._n
-        self._xbar[:] = 0.0
-        self._xbar[0] = m.hub_angle
-        strains = np.asarray(m.strains, dtype=float)[: self._n_meas - 1]
-        self._xbar[1 : n + 1] = self._strain_pinv @ strains
-        self._primed = True
-
-    def _correct(self, m: Measurement) -> FloatArray:
-        y = self._y
-        y[0] = m.hub_angle
-        y[1:] = m.strains[: self._n_meas - 1]
-        np.dot(self._corr_mat, self._xy, out=self._xhat)
-        return self._xhat
 
     def _law(self, x: FloatArray, ref: RefSample) -> float:
         K = self._K
@@ -203,14 +184,14 @@ class LQR(Controller):
     @property
     def estimate(self) -> FloatArray:
         """The filter's current state estimate x̂ = (θ, q, θ̇, q̇) (a copy)."""
-        return self._xhat.copy()
+        return self._observer.estimate
 
     def update(self, m: Measurement, ref: RefSample) -> float:
         """Torque [N m], saturated at the rig's limit. Real-time path."""
-        if not self._primed:
-            self._prime(m)
-        x = self._correct(m)
-        raw = self._law(x, ref) + self._offset.next()
+        h = self._interval(m.t)
+        obs = self._observer
+        x = obs.correct(m)
+        raw = self._law(obs.land(), ref) + self._offset.next()
         lim = self._limit
         tau = lim if raw > lim else (-lim if raw < -lim else raw)
         err = x[0] - ref.value
@@ -221,9 +202,8 @@ class LQR(Controller):
         ):
             # Conditional integration: only near the set-point (a step's long rise would wind
             # the integrator up) and never deeper into saturation.
-            self._z += self.dt * err
-        self._xt[-1] = tau
-        np.dot(self._pred_mat, self._xt, out=self._xbar)
+            self._z += h * err
+        obs.commit(tau)
         return tau
 
     def bumpless_from(self, m: Measurement, ref: RefSample, torque: float) -> None:
@@ -234,44 +214,60 @@ class LQR(Controller):
         offset decaying with 0.2 s (loading it into a slow integrator would hold it for
         seconds).
         """
-        n = self._n
-        self._prime(m)
-        self._xbar[n + 1] = m.hub_rate
-        self._xbar[n + 2 :] = np.asarray(m.modal_rate, dtype=float)[:n]
+        obs = self._observer
+        obs.reset()
+        obs.prime(m, rates=True, torque=torque)
         self._z = 0.0
-        # What update() will compute from this x̄ and the same measurement.
-        y = np.concatenate([[m.hub_angle], np.asarray(m.strains, dtype=float)[: self._n_meas - 1]])
-        x = self._IminusLC @ self._xbar + self._L @ y
-        self._offset.arm(torque - self._law(x, ref))
+        obs.correct(m)  # update() corrects this same reading again, to the same ŝ
+        self._offset.arm(torque - self._law(obs.land(), ref))
+
+    def linear_form(self, estimator: Any = None) -> LinearForm:
+        """(θ, ε…, θ_d) → τ: the filter, the regulator on the landing state and (with
+        q_integral > 0) the integrator z⁺ = z + dt·(θ̂ − θ_d) inside its zone."""
+        n_g = len(self.model.params.gauge_positions)
+        inputs = input_names(n_g)
+        obs = self._observer
+        ns = self._ns
+        row = np.zeros(ns + 1)  # over (ŝ_land, θ_d)
+        row[:ns] = -self._K
+        row[ns] = self._K[0]
+        names = obs.linear_form(inputs).outputs
+        form = obs.closed_law_form(static_form(row, names, ("torque",)), inputs)
+        if not self._has_int:
+            return form
+        # Add z: τ += −kz z;  z⁺ = z + dt·(θ̂[k|k] − θ_d), θ̂ = e₀·((I−LC)x̄ + L y).
+        b = obs.linear_blocks()
+        nz = form.n_states
+        theta_x = b["IminusLC"][0]  # over x̄, the first ns filter states
+        theta_y = b["L"][0]
+        A = np.zeros((nz + 1, nz + 1))
+        B = np.zeros((nz + 1, form.B.shape[1]))
+        A[:nz, :nz] = form.A
+        B[:nz] = form.B
+        A[nz, :ns] = self.dt * theta_x
+        A[nz, nz] = 1.0
+        B[nz, : theta_y.size] = self.dt * theta_y
+        B[nz, -1] = -self.dt
+        C = np.hstack([form.C, [[-self._kz]]])
+        # the torque also feeds the filter's prediction: the τ column of the filter's input
+        tau_in = np.zeros(nz + 1)
+        bl = obs.linear_form(inputs)
+        tau_in[:nz] = bl.B[:, -1]
+        A[:, nz] += tau_in * -self._kz
+        return LinearForm(A, B, C, form.D, inputs)
 
 
 def lqr_closed_loop(controller: LQR, truth: FlexLinkModel | None = None) -> ComplexArray:
     """Eigenvalues of the discrete closed loop: plant, Kalman filter, regulator, integrator.
 
-    The plant is ``truth`` (default: the controller's own design model) discretised at the
-    controller's dt; the filter sees the truth's hub angle and strains at the same gauges, so
-    a bigger truth model shows spill-over of the unmodelled modes. States (s, x̄, z). Every
-    |λ| < 1 means the linear loop (without saturation) is stable.
+    The plant is ``truth`` (default: the controller's own design model) sampled at the
+    controller's dt with its delay; the filter sees the truth's hub angle and strains at the
+    same gauges, so a bigger truth model shows spill-over of the unmodelled modes. Every
+    |λ| < 1 means the linear loop (without saturation) is stable. (``controlcore.margins``
+    gives the margins of every controller the same way.)
     """
-    c = controller
-    plant = c.model if truth is None else truth
-    ns = c._ns
-    Phi_t, Gam_t = discretize(plant.A, plant.B, c.dt)
-    gam_t = Gam_t[:, 0]
-    nt = plant.n_states
-    C_t = np.vstack([plant.output_matrix("hub_angle"), plant.output_matrix("strain")])
-    if C_t.shape[0] != c._n_meas:
-        raise ValueError("the truth model must have the same gauges as the design model")
-    # x̂ = (I − LC) x̄ + L C_t s ;  τ = −K x̂ − kz z ;  s⁺ = Φ_t s + γ_t τ ;
-    # x̄⁺ = Φ x̂ + γ τ ;  z⁺ = z + dt·x̂₀
-    M_hat = np.hstack([c._L @ C_t, c._IminusLC, np.zeros((ns, 1))])
-    tau_row = -c._K @ M_hat
-    tau_row[-1] -= c._kz
-    top = np.hstack([Phi_t, np.zeros((nt, ns + 1))]) + np.outer(gam_t, tau_row)
-    mid = c._Phi @ M_hat + np.outer(c._gam, tau_row)
-    bottom = c.dt * M_hat[:1]
-    bottom[0, -1] += 1.0
-    Acl = np.vstack([top, mid, bottom])
-    if not c._has_int:
-        Acl = Acl[:-1, :-1]
-    return np.linalg.eigvals(Acl)
+    from ..margins import closed_loop
+
+    plant = controller.model if truth is None else truth
+    form = controller.linear_form()
+    return closed_loop(plant, form, controller.dt, controller.delay_s).eigenvalues()

@@ -18,13 +18,14 @@ The reference is ignored.
 from __future__ import annotations
 
 import math
-from typing import ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import Field, model_validator
 
 from ..signals import Measurement, RefSample
 from .base import Controller, Gains, register
+from .linear import LinearForm, input_names, static_form
 
 __all__ = ["OpenLoop", "OpenLoopGains"]
 
@@ -125,3 +126,8 @@ class OpenLoop(Controller):
     def bumpless_from(self, m: Measurement, ref: RefSample, torque: float) -> None:
         """A profile restarts at the switch (t₀ = now); it does not continue any torque."""
         self._t0 = None
+
+    def linear_form(self, estimator: Any = None) -> LinearForm:
+        """No feedback: the profile is exogenous, so the linear map from (θ, ε…, θ_d) is 0."""
+        inputs = input_names(len(self.model.params.gauge_positions))
+        return static_form(np.zeros((1, len(inputs))), inputs, ("torque",))

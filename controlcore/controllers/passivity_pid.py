@@ -53,7 +53,7 @@ the remaining difference a decaying transfer offset).
 from __future__ import annotations
 
 import math
-from typing import ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -63,14 +63,23 @@ from pydantic import Field
 from ..model import FlexLinkModel
 from ..signals import Measurement, RefSample
 from .base import Controller, Gains, TransferOffset, register
+from .linear import LinearForm, input_names, series
+from .observer import ObserverGains, build_observer
 
-__all__ = ["PassivityPID", "PassivityPIDGains", "mir_rate_residues"]
+__all__ = ["PassivityPID", "PassivityPIDGains", "mir_rate_residues", "PRESETS"]
+
+#: Named gain sets. "paper": the SI gains of PHYSICS.md §5 on the delay-free loop, fed by the
+#: estimator's 3-gauge q̂ (for comparison); "robust": the defaults, which survive the delay.
+PRESETS: dict[str, dict[str, Any]] = {
+    "robust": {},
+    "paper": {"kp": 1.5, "Kx": 0.6, "ki": 0.06, "wf": 400.0, "estimate": "filtered"},
+}
 
 FloatArray = npt.NDArray[np.float64]
 ComplexArray = npt.NDArray[np.complex128]
 
 
-class PassivityPIDGains(Gains):
+class PassivityPIDGains(ObserverGains):
     """Gains of the passivity-based PID (SI, per radian of the tip-angle proxy)."""
 
     kp: float = Field(1.5, ge=0.0, le=1000.0, description="proportional gain [N m/rad]")
@@ -149,6 +158,7 @@ class PassivityPID(Controller):
         "outer PID on the tip-angle proxy with anti-windup and acceleration feed-forward"
     )
     Gains: ClassVar[type[Gains]] = PassivityPIDGains
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = PRESETS
 
     def _apply_gains(self) -> None:
         g = self.gains
@@ -167,29 +177,45 @@ class PassivityPID(Controller):
             raise ValueError(f"wf must be below the Nyquist rate pi/dt = {nyquist:.4g} rad/s")
         self._arm = p.hub_radius + p.beam_length
         self._w = np.asarray(g.modal_weights, dtype=float) / self._arm
-        # Tustin of s/(s/wf + 1): v[k] = a v[k-1] + b (y[k] - y[k-1]).
-        tau_f = 1.0 / g.wf
-        self._fa = (2.0 * tau_f - self.dt) / (2.0 * tau_f + self.dt)
-        self._fb = 2.0 / (2.0 * tau_f + self.dt)
+        # Tustin of s/(s/wf + 1): v[k] = a v[k-1] + b (y[k] - y[k-1]), a, b of the interval.
+        self._tau_f = 1.0 / g.wf
+        self._fa, self._fb = self._tustin(self.dt)
         self._kp, self._ki, self._kd, self._kx = g.kp, g.ki, g.kd, g.Kx
         self._rate_ff = 1.0 if g.rate_feedforward else 0.0
         self._limit = p.torque_limit
         self._back_calc = g.anti_windup == "back_calculation"
-        self._kt = self.dt / g.tracking_time_s
+        self._tracking_time = g.tracking_time_s
         self._zone = g.integral_zone
         self._ff_gain = g.alpha * float(self.model.M[0, 0])
         self._ff_value = g.feedforward == "filtered_reference"
         self._beta = g.beta
         if g.beta > 0:
             b = g.beta
-            A = np.array([[0.0, 1.0], [-1.0 / b**2, -2.0 / b]])
-            B = np.array([[0.0], [1.0 / b**2]])
-            aug = np.zeros((3, 3))
-            aug[:2, :2], aug[:2, 2:] = A, B
-            E = scipy.linalg.expm(aug * self.dt)
-            self._Phi = tuple(map(tuple, E[:2, :2].tolist()))
-            self._Gam = (float(E[0, 2]), float(E[1, 2]))
+            self._ff_A = np.array([[0.0, 1.0], [-1.0 / b**2, -2.0 / b]])
+            self._ff_B = np.array([[0.0], [1.0 / b**2]])
+            self._Phi, self._Gam = self._ff_step(self.dt)
             self._Cf = (-1.0 / b**2, -2.0 / b, 1.0 / b**2)  # accel = c·x + d·u
+        self._observer = build_observer(self, g)
+        if self._observer is not None:
+            n1 = self.model.n_modes + 1
+            row = np.zeros(self.model.n_states)
+            row[:n1] = self.model.mir_row(g.modal_weights) / self._arm  # ȳ over s
+            self._mir_row = row
+            rate_row = np.zeros(self.model.n_states)
+            rate_row[n1:] = row[:n1]  # dȳ/dt over s
+            self._mir_rate_row = rate_row
+        self._lp = math.exp(-g.wf * self.dt)  # ZOH low-pass ωf/(s+ωf) of the observer's rate
+
+    def _tustin(self, h: float) -> tuple[float, float]:
+        t2 = 2.0 * self._tau_f
+        return (t2 - h) / (t2 + h), 2.0 / (t2 + h)
+
+    def _ff_step(self, h: float) -> tuple[tuple, tuple]:
+        """Exact (ZOH) step of the feed-forward filter over h [s]."""
+        aug = np.zeros((3, 3))
+        aug[:2, :2], aug[:2, 2:] = self._ff_A, self._ff_B
+        E = scipy.linalg.expm(aug * h)
+        return tuple(map(tuple, E[:2, :2].tolist())), (float(E[0, 2]), float(E[1, 2]))
 
     def reset(self) -> None:
         self._primed = False
@@ -198,10 +224,16 @@ class PassivityPID(Controller):
         self._y_prev = 0.0  # [rad]
         self._x0 = 0.0  # feed-forward filter state: filtered value [rad] (or accel)
         self._x1 = 0.0  # and its rate
+        self._t_prev = math.nan
         self._offset = TransferOffset(self.dt)
+        if self._observer is not None:
+            self._observer.reset()
 
     def tip_proxy(self, m: Measurement) -> float:
-        """ȳ = y_MIR/(R+L) [rad] from the encoder and the modal estimate."""
+        """ȳ = y_MIR/(R+L) [rad]: from the encoder and the modal estimate, or (observer) the
+        filter's state predicted to the instant the torque lands (call after its correction)."""
+        if self._observer is not None:
+            return float(self._mir_row.dot(self._observer.land()))
         return m.hub_angle - float(np.dot(self._w, m.modal))
 
     def _prime(self, y: float, ref: RefSample, rate: float = 0.0) -> None:
@@ -225,14 +257,18 @@ class PassivityPID(Controller):
             return self._ff_gain * (c0 * self._x0 + c1 * self._x1 + d * ref.value)
         return self._ff_gain * self._x0
 
-    def _ff_advance(self, ref: RefSample) -> None:
-        """Move the feed-forward filter one period on with this cycle's input."""
+    def _ff_advance(self, ref: RefSample, h: float) -> None:
+        """Move the feed-forward filter on by the interval h [s] with this cycle's input."""
         if self._ff_gain == 0.0 or self._beta == 0.0:
             return
         u = ref.value if self._ff_value else ref.accel
         x0, x1 = self._x0, self._x1
-        (p00, p01), (p10, p11) = self._Phi
-        g0, g1 = self._Gam
+        if abs(h - self.dt) <= 1e-9 * self.dt:
+            (p00, p01), (p10, p11) = self._Phi
+            g0, g1 = self._Gam
+        else:  # a late reading (rare): the exact step over the measured interval
+            (p00, p01), (p10, p11) = (Phi := self._ff_step(h))[0]
+            g0, g1 = Phi[1]
         self._x0 = p00 * x0 + p01 * x1 + g0 * u
         self._x1 = p10 * x0 + p11 * x1 + g1 * u
 
@@ -248,30 +284,43 @@ class PassivityPID(Controller):
 
     def update(self, m: Measurement, ref: RefSample) -> float:
         """Torque [N m], saturated at the rig's limit. Real-time path."""
+        h = self._interval(m.t)
+        obs = self._observer
+        if obs is not None:
+            obs.correct(m)
         y = self.tip_proxy(m)
         if not self._primed:
             self._prime(y, ref)
-        v = self._fa * self._v + self._fb * (y - self._y_prev)
+        if obs is not None:
+            # C(s) = Kx·s/(s/ωf+1) on ȳ realised as Kx·ωf/(s+ωf) on the observer's dȳ/dt:
+            # the same law, without differencing the filter's corrections.
+            lp = self._lp if h == self.dt else math.exp(-h / self._tau_f)
+            v = lp * self._v + (1.0 - lp) * float(self._mir_rate_row.dot(obs.land()))
+        else:
+            fa, fb = (self._fa, self._fb) if h == self.dt else self._tustin(h)
+            v = fa * self._v + fb * (y - self._y_prev)
         self._v, self._y_prev = v, y
         raw = self._law(ref, y, v) + self._offset.next()
-        self._ff_advance(ref)
+        self._ff_advance(ref, h)
         lim = self._limit
         tau = lim if raw > lim else (-lim if raw < -lim else raw)
         e = ref.value - y
         integral = self._integral
         if -self._zone < e < self._zone:
-            integral += self._ki * e * self.dt
+            integral += self._ki * e * h
         if tau != raw:
             if self._back_calc:
-                # Back-calculation that only unwinds: the correction (τ_sat − τ)·dt/T_t may
+                # Back-calculation that only unwinds: the correction (τ_sat − τ)·h/T_t may
                 # bring the integrator towards zero but never push it past zero (a saturating
                 # feed-forward kick must not wind it the other way).
-                corr = (tau - raw) * self._kt
+                corr = (tau - raw) * h / self._tracking_time
                 if integral * corr < 0.0:
                     integral = integral + corr if abs(corr) < abs(integral) else 0.0
             elif (e > 0.0) == (raw > 0.0):
                 integral = self._integral  # clamping: no integration deeper into saturation
         self._integral = integral
+        if obs is not None:
+            obs.commit(tau)
         return tau
 
     def bumpless_from(self, m: Measurement, ref: RefSample, torque: float) -> None:
@@ -283,8 +332,89 @@ class PassivityPID(Controller):
         loaded into the integrator: with ki/kp ≈ 0.04 1/s the integrator would hold it for tens
         of seconds.
         """
+        obs = self._observer
+        if obs is not None:
+            obs.reset()
+            obs.prime(m, rates=True, torque=torque)
+            obs.correct(m)  # update() corrects this same reading again, to the same ŝ
         y = self.tip_proxy(m)
         rate = m.hub_rate - float(np.dot(self._w, m.modal_rate))
         self._prime(y, ref, rate)
-        v = self._fa * self._v + self._fb * (y - self._y_prev)  # what update() will compute
+        if obs is not None:  # what update() will compute
+            v = self._lp * self._v + (1 - self._lp) * float(self._mir_rate_row.dot(obs.land()))
+        else:
+            v = self._fa * self._v + self._fb * (y - self._y_prev)
         self._offset.arm(torque - self._law(ref, y, v))
+
+    def linear_form(self, estimator: Any = None) -> LinearForm:
+        """(θ, ε…, θ_d) → τ about a set-point (no saturation; the integrator inside its zone).
+
+        States: [estimator or observer] then (v[k−1], ȳ[k−1], I, x₀, x₁) of the compensator,
+        the integrator and the feed-forward filter (driven by θ_d only).
+        """
+        n_g = len(self.model.params.gauge_positions)
+        inputs = input_names(n_g)
+        obs = self._observer
+        if obs is not None:
+            front = obs.linear_form(inputs)
+            y_row = np.append(self._mir_row, 0.0)  # ȳ over (ŝ_land, θ_d)
+        else:
+            est = self._estimator(estimator)
+            outs = est.linear_outputs()
+            est_form = est.linear_form()
+            front = LinearForm(
+                est_form.A,
+                est_form.B,
+                np.vstack([est_form.C, np.zeros((1, est_form.n_states))]),
+                np.vstack([est_form.D, np.eye(len(inputs))[-1:]]),
+                inputs,
+                (*outs, "reference"),
+            )
+            y_row = np.zeros(len(outs) + 1)
+            y_row[outs.index("hub_angle")] = 1.0
+            for i, w in enumerate(self._w):
+                y_row[outs.index(f"modal_{i}")] = -w
+        rate_row = None
+        if obs is not None:
+            rate_row = np.append(self._mir_rate_row, 0.0)
+        law = self._law_form(y_row, front.outputs, rate_row)
+        if obs is not None:
+            return obs.closed_law_form(law, inputs)
+        return series(front, law)
+
+    def _law_form(self, y_row, names: tuple[str, ...], rate_row=None) -> LinearForm:
+        """The compensator, integrator, feed-forward and law on inputs ``names`` (…, θ_d)."""
+        dt, fa, fb = self.dt, self._fa, self._fb
+        kdx = self._kd + self._kx
+        ny = len(names)
+        r_col = np.zeros(ny)
+        r_col[-1] = 1.0
+        ff = self._ff_gain != 0.0 and self._beta > 0.0
+        nz = 5
+        A, B = np.zeros((nz, nz)), np.zeros((nz, ny))
+        C, D = np.zeros((1, nz)), np.zeros((1, ny))
+        if rate_row is None:  # v = fa z0 − fb z1 + fb ȳ (Tustin of the angle)
+            v_c, v_d = np.array([fa, -fb, 0, 0, 0]), fb * y_row
+        else:  # v = lp z0 + (1 − lp) dȳ/dt (low-pass of the observer's rate)
+            v_c, v_d = np.array([self._lp, 0, 0, 0, 0]), (1 - self._lp) * rate_row
+        A[0], B[0] = v_c, v_d
+        B[1] = y_row
+        A[2, 2] = 1.0
+        B[2] = self._ki * dt * (r_col - y_row)
+        C[0] = -kdx * v_c
+        C[0, 2] = 1.0
+        D[0] = self._kp * (r_col - y_row) - kdx * v_d
+        if ff:
+            (p00, p01), (p10, p11) = self._Phi
+            g0, g1 = self._Gam
+            A[3:, 3:] = [[p00, p01], [p10, p11]]
+            u_col = r_col  # filtered_reference filters θ_d; reference_accel sees 0 at a step
+            if self._ff_value:
+                B[3], B[4] = g0 * u_col, g1 * u_col
+                c0, c1, d = self._Cf
+                C[0, 3] += self._ff_gain * c0
+                C[0, 4] += self._ff_gain * c1
+                D[0] += self._ff_gain * d * r_col
+            else:
+                C[0, 3] += self._ff_gain
+        return LinearForm(A, B, C, D, names)
