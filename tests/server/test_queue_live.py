@@ -39,7 +39,7 @@ HTTP = httpx.Client(timeout=30.0)
 # Serves create_app's app with the class queue added (server.classroom.app.with_classroom,
 # a no-op once the server wires the queue itself). Imports inside main(): spawned children
 # re-import this file.
-SERVE_CLASS = '''
+SERVE_CLASS = """
 import sys
 
 
@@ -65,7 +65,7 @@ def main():
 
 if __name__ == "__main__":
     main()
-'''
+"""
 
 
 def start_class_server(data_dir: Path, script_dir: Path, **settings: str) -> LiveServer:

@@ -10,7 +10,7 @@ import pytest
 from server.classroom.queue import ClassQueue, QueueConfig, QueueError
 from server.classroom.sql_store import SqlStore
 from server.db import default_url, make_engine, migrate
-from server.lease import LeaseError
+from server.lease import LeaseError, LeaseManager
 
 LECTURER = "lecturer-secret-token"
 # Small round numbers make the hand-computed ETAs below easy to check.
@@ -257,4 +257,73 @@ def test_restart_keeps_the_queue_and_interrupts_the_slot(tmp_path: Path, clock: 
     assert snap["you"]["position"] == 1  # Bob's token still works after the restart
     with pytest.raises(QueueError) as blocked:
         q2.join("Carol")
+    assert blocked.value.code == "blocked"
+
+
+def test_a_class_of_thirty_for_an_hour(q: ClassQueue, clock: Clock) -> None:
+    """30 students join in order; each confirms at once, runs, heartbeats, and the slot ends
+    by time. The lecturer moves one student up. One hour of virtual time: 30 x (100 + 10) s
+    = 3300 s. Every slot is in the log, in the order the queue promised."""
+    start = clock.t
+    tokens = {f"s{i:02d}": q.join(f"s{i:02d}")["token"] for i in range(30)}
+    q.move(LECTURER, "s29", 1)  # s00 is already offered; s29 goes next
+    order = ["s00", "s29"] + [f"s{i:02d}" for i in range(1, 29)]
+    served: list[str] = []
+    while len(served) < 30:
+        slot = q.holder()
+        if slot is None:  # a handover gap: to its end
+            deadline = q.next_deadline()
+            if deadline is None:
+                break
+            clock.t = deadline
+            continue
+        served.append(slot.name)
+        q.confirm(tokens[slot.name])
+        q.note_run(len(served), slot.name)
+        beat(q, clock, tokens[slot.name], clock.t + CFG.slot_s)
+        assert [a.home for a in q.advance()] in ([True], [])
+    assert served == order
+    assert clock.t == start + 30 * CFG.slot_s + 29 * CFG.handover_s  # confirms were prompt
+    beat(q, clock, tokens["s28"], start + 3600)
+    log = q.store.sessions()
+    assert [r.name for r in log] == order
+    assert all(r.ended == "expired" and r.detail == "slot time is up" for r in log[:-1])
+    assert [r.runs[0]["id"] for r in log] == list(range(1, 31))
+    gaps = [b.started_at - a.ended_at for a, b in zip(log[:-1], log[1:], strict=True)]
+    assert gaps == [CFG.handover_s] * 29
+    # The last one alone: nobody waits, so their slot is renewed instead of ended.
+    assert log[-1].ended is None and q.holder().name == "s28"
+
+
+def test_lease_manager_view(clock: Clock) -> None:
+    """The operator lease as server.deps and the lease routes see it (moved here from
+    test_units.py): TTL expiry, 401/403, the lecturer's revoke."""
+    leases = LeaseManager(10.0, lecturer_token="lecturer-token", clock=clock)
+    token, lease = leases.acquire("alice")
+    assert lease.holder == "alice" and leases.require(token) == "alice"
+    assert lease.expires_in_s == 10.0
+    with pytest.raises(LeaseError) as err:
+        leases.acquire("bob")
+    assert err.value.code == "conflict" and err.value.holder == "alice"
+    with pytest.raises(LeaseError) as err:
+        leases.require(None)
+    assert err.value.code == "unauthorized" and err.value.holder == "alice"
+    with pytest.raises(LeaseError) as err:
+        leases.require("guess")
+    assert err.value.code == "forbidden"
+    clock.t += 9.0
+    assert leases.heartbeat(token).expires_in_s == 10.0  # renewed: 10 s from now
+    clock.t += 9.0
+    assert leases.require(token) == "alice"
+    clock.t += 1.0  # 10 s since the heartbeat: expired
+    assert leases.current() is None
+    with pytest.raises(LeaseError):
+        leases.require(token)
+    token_b, _ = leases.acquire("bob")  # nobody waits: no handover gap holds bob up
+    assert leases.require("lecturer-token") == "lecturer"  # the lecturer operates any time
+    assert leases.release("lecturer-token") == "bob"
+    with pytest.raises(LeaseError):
+        leases.require(token_b)
+    with pytest.raises(QueueError) as blocked:
+        leases.acquire("Bob")  # revoked: not straight back
     assert blocked.value.code == "blocked"

@@ -11,7 +11,6 @@ import pytest
 from pydantic import ValidationError
 
 from server.config import Settings, is_loopback
-from server.lease import LeaseError, LeaseManager
 from server.recorder import RunRecorder, load_csv, run_dir_name
 from server.stream import encode_frame_body
 
@@ -38,42 +37,6 @@ def test_settings_from_environment(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("FLEXLAB_RATE_HZ", "nan")
     with pytest.raises(ValidationError):
         Settings()
-
-
-class FakeClock:
-    def __init__(self) -> None:
-        self.now = 100.0
-
-    def __call__(self) -> float:
-        return self.now
-
-
-def test_lease_rules_on_a_fake_clock() -> None:
-    clock = FakeClock()
-    leases = LeaseManager(10.0, lecturer_token="lecturer-token", clock=clock)
-    token, lease = leases.acquire("alice")
-    assert lease.holder == "alice" and leases.require(token) == "alice"
-    with pytest.raises(LeaseError) as err:
-        leases.acquire("bob")
-    assert err.value.code == "conflict" and err.value.holder == "alice"
-    with pytest.raises(LeaseError) as err:
-        leases.require(None)
-    assert err.value.code == "unauthorized" and err.value.holder == "alice"
-    with pytest.raises(LeaseError) as err:
-        leases.require("guess")
-    assert err.value.code == "forbidden"
-    clock.now += 9.0
-    leases.heartbeat(token)  # renewed: 10 s from now
-    clock.now += 9.0
-    assert leases.require(token) == "alice"
-    clock.now += 1.0  # 10 s since the heartbeat: expired
-    assert leases.current() is None
-    with pytest.raises(LeaseError):
-        leases.require(token)
-    token_b, _ = leases.acquire("bob")
-    assert leases.release("lecturer-token") == "bob"
-    with pytest.raises(LeaseError):
-        leases.require(token_b)
 
 
 def test_frames_decimate_on_sample_numbers() -> None:
