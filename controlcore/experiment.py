@@ -232,7 +232,7 @@ def _truth(model: FlexLinkModel, states: FloatArray) -> tuple[dict[str, FloatArr
 
 def _run_loop(s: ExperimentSpec, progress: Callable[[float], None] | None) -> RunResult:
     rig = s.rig_config().build(s.rate_hz, "virtual")
-    rig.record_truth()
+    rig.record_truth(capacity=int(s.duration_s * s.rate_hz) + 16)
     loop = ControlLoop(
         rig,
         rate_hz=s.rate_hz,

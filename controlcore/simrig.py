@@ -321,7 +321,8 @@ class SimRig(HardwareBackend):
         self._n = self.model.n_modes
         self._ns = self.model.n_states
         self._strain_C = self.model.output_matrix("strain")
-        self._truth: list[FloatArray] | None = None
+        self._truth: FloatArray | None = None  # rows (t, applied torque, state), grown x2
+        self._n_truth = 0
         self._set_period(float(dt))
         self._setup_state()
 
@@ -537,10 +538,7 @@ class SimRig(HardwareBackend):
             status |= DeviceStatus.ADC_CLIPPED
         self._seq += 1
         if self._truth is not None:
-            row = np.empty(self._ns + 2)
-            row[0], row[1] = self._t, self._applied
-            row[2:] = x[: self._ns]
-            self._truth.append(row)
+            self._log_truth(x)
         return Reading(
             t=self._t,
             hub_angle=self.encoder.angle(counts),
@@ -557,15 +555,26 @@ class SimRig(HardwareBackend):
         self._command = float(torque_nm)
 
     # --- ground truth for tests, experiments and the 3D view (never used by controllers) -
-    def record_truth(self, on: bool = True) -> None:
+    def record_truth(self, on: bool = True, capacity: int = 4096) -> None:
         """Log (t, applied torque, true state) at every read from now on (or stop logging)."""
-        self._truth = [] if on else None
+        self._truth = np.empty((max(1, capacity), self._ns + 2)) if on else None
+        self._n_truth = 0
+
+    def _log_truth(self, x: FloatArray) -> None:
+        buf = self._truth
+        assert buf is not None
+        if self._n_truth == buf.shape[0]:
+            buf = self._truth = np.concatenate([buf, np.empty_like(buf)])
+        row = buf[self._n_truth]
+        row[0], row[1] = self._t, self._applied
+        row[2:] = x[: self._ns]
+        self._n_truth += 1
 
     def truth_log(self) -> FloatArray:
         """(N, 2 + n_states): plant time [s], last applied torque [N m], state, per read."""
-        if not self._truth:
+        if self._truth is None:
             return np.empty((0, self._ns + 2))
-        return np.vstack(self._truth)
+        return self._truth[: self._n_truth].copy()
 
     @property
     def true_state(self) -> FloatArray:

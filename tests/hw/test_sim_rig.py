@@ -330,3 +330,19 @@ def test_sim_rig_config_builds_updates_and_names_the_field() -> None:
             cfg.updated(changes)
         assert info.value.field == field, (changes, info.value)
     assert cfg.updated({"torque_constant_nm_per_a": 0.3}).motor is not None
+
+
+def test_truth_log_grows_past_its_capacity_and_keeps_every_read() -> None:
+    rig = SimRig(clock="virtual")
+    rig.configure()
+    rig.activate()
+    rig.record_truth(capacity=2)
+    for _ in range(5):
+        rig.read()
+        rig.write(0.5)
+        rig.advance(rig.dt)
+    log = rig.truth_log()
+    assert log.shape == (5, 2 + rig.model.n_states)
+    np.testing.assert_allclose(log[:, 0], np.arange(5) * rig.dt, atol=1e-15)
+    assert log[0, 2] == 0.0 < log[-1, 2]  # the hub angle moved under the torque
+    assert list(log[1:, 1]) == [0.5] * 4  # applied torque of the period before each read
