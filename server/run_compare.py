@@ -1,9 +1,10 @@
 """Side-by-side metrics of 2–6 recorded runs (``GET /api/runs/compare``, the overlay's table).
 
-Each run is measured over its RUNNING rows (``mode == 1``), with time from the first of them,
-as the recorder does. Step references give the tip angle's rise time (10 → 90 % of the move),
-settling time (last exit from a ±2 % band) and overshoot; every run gives peak tip deflection,
-peak torque and the RMS tracking error of tip and hub against the reference. Beside them: the
+Each run is measured by ``controlcore.analysis.run_metrics`` (the one metrics function, as
+for the recorder's metadata) over its RUNNING rows (``mode == 1``), time from the first of
+them. Step-like references give the tip angle's rise time (10 → 90 % of the move), settling
+time (last exit from a ±2 % band) and overshoot; every run gives peak tip deflection, peak
+torque and the RMS tracking error of tip and hub against the reference. Beside them: the
 controller with its initial gains and their changes during the run, the reference, and the rig
 (with the rig parameters that differ between the runs compared).
 """
@@ -15,16 +16,14 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
 from .recorder import json_safe
 from .run_data import RunData, controller_text
 
 __all__ = ["COMPARE_ROWS", "run_table_entry", "compare_runs", "MIN_RUNS", "MAX_RUNS"]
 
-FloatArray = npt.NDArray[np.float64]
 MIN_RUNS, MAX_RUNS = 2, 6
-SETTLING_BAND = 0.02  # [-] of the move
+SETTLING_BAND = 0.02  # [-] of the move: analysis.step_metrics' default band
 
 #: (key, label, unit) of each table row, in display order.
 COMPARE_ROWS: tuple[tuple[str, str, str], ...] = (
@@ -40,66 +39,45 @@ COMPARE_ROWS: tuple[tuple[str, str, str], ...] = (
 _SIGNALS = ("t", "mode", "hub_angle", "tip_angle", "tip_deflection", "torque", "reference")
 
 
-def _running(cols: dict[str, FloatArray]) -> dict[str, FloatArray]:
-    """The RUNNING rows (all rows if fewer than two are), time from the first of them."""
-    keep = cols["mode"] == 1 if "mode" in cols else np.ones(cols["t"].shape, bool)
-    if keep.sum() >= 2:
-        cols = {k: v[keep] for k, v in cols.items()}
-    out = dict(cols)
-    if out["t"].size:
-        out["t"] = out["t"] - out["t"][0]
-    return out
-
-
-def _step_target(reference: dict[str, Any]) -> tuple[float, float, float] | None:
-    """(initial, target, t_step) of a step reference, None for any other kind."""
-    if reference.get("kind") != "step":
-        return None
-    try:
-        initial = float(reference.get("offset") or 0.0)
-        target = initial + float(reference["amplitude"])
-        start = float(reference.get("start") or 0.0)
-    except (KeyError, TypeError, ValueError):
-        return None
-    return (initial, target, start) if target != initial else None
-
-
-def _finite(v: float | None) -> float | None:
-    return v if v is not None and math.isfinite(v) else None
+def _finite(v: Any) -> float | None:
+    return float(v) if isinstance(v, int | float) and math.isfinite(v) else None
 
 
 def run_metrics_of(run: RunData) -> dict[str, Any]:
-    """The table's metrics of one run (None where a metric does not apply)."""
-    names = [n for n in _SIGNALS if n in run.fields]
-    cols = _running(run.columns(names))
-    t = cols["t"]
-    out: dict[str, Any] = dict.fromkeys(k for k, _, _ in COMPARE_ROWS)
-    out["n_samples"] = int(t.size)
-    if t.size < 2:
-        return out
-    out["duration_s"] = float(t[-1] + (t[1] - t[0]))
-    out["peak_torque_nm"] = float(np.max(np.abs(cols["torque"])))
-    out["peak_tip_deflection_m"] = float(np.max(np.abs(cols["tip_deflection"])))
-    ref = cols["reference"]
-    out["rms_tracking_error_tip_rad"] = float(np.sqrt(np.mean((ref - cols["tip_angle"]) ** 2)))
-    out["rms_tracking_error_hub_rad"] = float(np.sqrt(np.mean((ref - cols["hub_angle"]) ** 2)))
-    step = _step_target(run.reference)
-    out["signal"] = "tip_angle"
-    if step is not None:
-        from controlcore import analysis
+    """The table's metrics of one run (None where a metric does not apply), from
+    ``controlcore.analysis.run_metrics``: the metrics the recorder stores, so the table and
+    the Runs panel agree."""
+    from controlcore.analysis import run_metrics
+    from controlcore.experiment import RunResult
 
-        initial, target, start = step
-        try:
-            m = analysis.step_metrics(
-                t, cols["tip_angle"], target, initial=initial, t_step=start, band=SETTLING_BAND
-            )
-        except ValueError as exc:  # e.g. the run ended before the step
-            out["metrics_error"] = str(exc)
-        else:
-            out["rise_time_s"] = _finite(m.rise_time)
-            out["settling_time_s"] = _finite(m.settling_time)
-            out["overshoot_pct"] = _finite(m.overshoot)
-            out["settled"] = m.settled
+    names = [n for n in _SIGNALS if n in run.fields]
+    cols = run.columns(names)
+    rows = np.column_stack([cols[n] for n in names])
+    m = run_metrics(RunResult.from_rows(names, rows, reference=run.reference, metrics=False))
+    step = m.get("step_tip_angle") or {}
+    tracking = m.get("tracking_tip_angle") or {}
+    out: dict[str, Any] = {
+        "n_samples": m.get("n_samples"),
+        "duration_s": _finite(m.get("duration_s")),
+        "rise_time_s": _finite(step.get("rise_time")),
+        "settling_time_s": _finite(step.get("settling_time")),
+        "overshoot_pct": _finite(step.get("overshoot")),
+        "settled": step.get("settled"),
+        "peak_tip_deflection_m": _finite(m.get("peak_tip_deflection_m")),
+        "peak_torque_nm": _finite(m.get("peak_torque_nm")),
+        "rms_tracking_error_hub_rad": _finite(m.get("rms_tracking_error_rad")),
+        "rms_tracking_error_tip_rad": _finite(tracking.get("rms_error")),
+        "signal": "tip_angle",
+    }
+    if out["rms_tracking_error_tip_rad"] is None and rows.shape[0] >= 2:
+        # run_metrics gives the tip's RMS for periodic references only; over the same RUNNING
+        # rows it is one line.
+        keep = cols["mode"] == 1 if "mode" in cols else np.ones(rows.shape[0], bool)
+        keep = keep if keep.sum() >= 2 else np.ones(rows.shape[0], bool)
+        err = cols["reference"][keep] - cols["tip_angle"][keep]
+        out["rms_tracking_error_tip_rad"] = float(np.sqrt(np.mean(err**2)))
+    if "metrics_error" in m:
+        out["metrics_error"] = m["metrics_error"]
     return out
 
 
@@ -179,7 +157,8 @@ def compare_runs(runs: Sequence[RunData]) -> dict[str, Any]:
             "rig_differences": differences,
             "definitions": {
                 "window": "RUNNING rows (mode == 1), time from the first of them",
-                "rise_time_s": "tip angle, 10 % to 90 % of the step (interpolated)",
+                "rise_time_s": "tip angle, 10 % to 90 % of the step (interpolated); step, "
+                "ramp, trapezoid and minimum-jerk references",
                 "settling_time_s": f"tip angle, last exit from ±{SETTLING_BAND:.0%} of the step",
                 "overshoot_pct": "tip angle's peak past the target, % of the step",
                 "rms_tracking_error_tip_rad": "sqrt(mean((reference - tip_angle)^2))",
