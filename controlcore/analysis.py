@@ -405,7 +405,9 @@ def run_metrics(result: _Run, *, settle_periods: float = 1.0) -> dict[str, Any]:
     Always: ``n_samples``, ``duration_s``, ``peak_torque_nm``, ``peak_tip_deflection_m`` (the
     gauge estimate; ``peak_true_tip_deflection_m`` too when the truth is there),
     ``rms_tracking_error_rad`` (reference − encoder angle), ``final_hub_angle_rad``,
-    ``final_tip_angle_rad``, and ``timing`` when the run carries loop timing. Only samples
+    ``final_tip_angle_rad``, and ``timing`` when the run carries loop timing and did not run
+    in virtual time (``meta["clock"] == "virtual"``: the same spec gives the same metrics,
+    whichever entry point ran it and how busy the machine was). Only samples
     while RUNNING count when a ``mode`` column is there (a recording's last row is the cycle
     after the stop).
 
@@ -440,7 +442,9 @@ def run_metrics(result: _Run, *, settle_periods: float = 1.0) -> dict[str, Any]:
     out["rms_tracking_error_rad"] = float(np.sqrt(np.mean(err**2)))
     out["final_hub_angle_rad"] = float(col["hub_angle"][-1])
     out["final_tip_angle_rad"] = float(col["tip_angle"][-1])
-    if "period_error" in col and "exec_time" in col:
+    # Loop timing says something about a real-time run only; a virtual-time experiment's
+    # exec times vary from run to run and would make its metrics irreproducible.
+    if "period_error" in col and "exec_time" in col and result.meta.get("clock") != "virtual":
         pe = np.abs(col["period_error"])
         out["timing"] = {
             "period_error_p50_s": float(np.percentile(pe, 50)),

@@ -205,6 +205,7 @@ def run_experiment(
 def _meta(s: ExperimentSpec, engine: str, rig: SimRig, model: FlexLinkModel) -> dict[str, Any]:
     return {
         "engine": engine,
+        "clock": "virtual",
         "name": s.name,
         "duration_s": s.duration_s,
         "rate_hz": s.rate_hz,
@@ -325,8 +326,13 @@ def _run_fast(s: ExperimentSpec) -> RunResult:
     )  # fmt: skip
     rig.close()
     result = _from_sim(res, model)
-    result.meta = {**_meta(s, "fast", rig, model), "mode": "IDLE", "reason": "run complete",
-                   "path": res.meta.get("path")}  # fmt: skip
+    result.meta = {
+        **_meta(s, "fast", rig, model),
+        "mode": "IDLE",
+        "reason": "run complete",
+        "path": res.meta.get("path"),
+        "controller": {"name": ctrl.name, "gains": ctrl.gains.model_dump(mode="json")},
+    }
     result.events = [
         {"t": 0.0, "event": "run", "duration_s": s.duration_s},
         {"t": float(res.t.size) * dt, "event": "end", "mode": "IDLE", "reason": "run complete"},

@@ -229,3 +229,19 @@ def test_controlcore_imports_no_plotting_hw_or_server() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_the_same_spec_gives_identical_metrics_twice_and_a_fault_is_reported() -> None:
+    """What the cross-entry-point test relies on: a virtual-time run's metrics are a function
+    of the spec alone (no loop timing in them). A run the supervisor stops says so."""
+    spec = _spec(duration_s=0.5, rig={"gauge_noise_v": 0.005})
+    a, b = run_experiment(spec), run_experiment(spec)
+    assert a.metrics == b.metrics and "timing" not in a.metrics
+    assert json.loads(json.dumps(a.metrics, allow_nan=False)) == a.metrics
+    crash = run_experiment(
+        _spec(controller={"name": "open_loop", "gains": {"profile": "constant", "amplitude": 5.0}},
+              reference={"kind": "step", "amplitude": 0.0}, duration_s=3.0)
+    )  # fmt: skip
+    assert crash.meta["mode"] == "FAULT" and "tip deflection" in crash.meta["reason"]
+    assert crash.transitions[-1]["to"] == "FAULT"
+    assert len(crash) < 100 and crash.events[-1]["mode"] == "FAULT"
