@@ -232,9 +232,10 @@ class SimRigConfig(BaseModel):
 
         Keys: any FlexLinkParams field (``payload_mass``, ``encoder_counts_per_rev``,
         ``adc_bits``...), any ActuatorOptions field (``delay_s``, ``backlash_rad``...), the
-        MotorOptions fields (setting one turns the motor model on), ``motor`` (an object or
-        null), and this class's own fields. Unknown keys and refused values raise
-        SimRigConfigError naming the field.
+        MotorOptions fields (setting one turns the motor model on), ``motor`` (an object; False
+        turns the model off), ``gauge_filter_hz`` (0 turns the filter off), and this class's
+        own fields. ``None`` means "keep" (ModelUpdate's omitted fields). Unknown keys and
+        refused values raise SimRigConfigError naming the field.
         """
         data = self.model_dump()
         params, actuator = dict(data["params"]), dict(data["actuator"])
@@ -248,13 +249,15 @@ class SimRigConfig(BaseModel):
                 actuator[key] = value
             elif key in _MOTOR_FIELDS:
                 motor = {**(motor or dataclasses.asdict(MotorOptions())), key: value}
+            elif key == "motor":
+                motor = None if value is False else value
+            elif key == "gauge_filter_hz" and value == 0:
+                data[key] = None
             elif key in type(self).model_fields and key not in ("params", "actuator"):
                 data[key] = value
             else:
                 raise SimRigConfigError(f"unknown rig field {key!r}", key)
-        if "motor" not in changes:
-            data["motor"] = motor
-        data["params"], data["actuator"] = params, actuator
+        data["params"], data["actuator"], data["motor"] = params, actuator, motor
         try:
             return type(self).model_validate(data)
         except ValidationError as exc:

@@ -329,7 +329,11 @@ def test_sim_rig_config_builds_updates_and_names_the_field() -> None:
         with pytest.raises(SimRigConfigError) as info:
             cfg.updated(changes)
         assert info.value.field == field, (changes, info.value)
-    assert cfg.updated({"torque_constant_nm_per_a": 0.3}).motor is not None
+    with_motor = cfg.updated({"torque_constant_nm_per_a": 0.3, "gauge_filter_hz": 400.0})
+    assert with_motor.motor is not None and with_motor.motor.torque_constant_nm_per_a == 0.3
+    assert with_motor.updated({"motor": None}) == with_motor  # None keeps
+    off = with_motor.updated({"motor": False, "gauge_filter_hz": 0})
+    assert off.motor is None and off.gauge_filter_hz is None
 
 
 def test_truth_log_grows_past_its_capacity_and_keeps_every_read() -> None:
