@@ -149,7 +149,10 @@ class Heartbeat:
     def _main(self, url: str, token: str) -> None:
         with httpx.Client(timeout=10.0) as client:
             while not self._stop.wait(TTL_S / 6):
-                r = client.post(url + "/api/lease/heartbeat", headers=bearer(token))
+                try:
+                    r = client.post(url + "/api/lease/heartbeat", headers=bearer(token))
+                except httpx.TransportError:  # the server was killed (the restart test)
+                    return
                 if r.status_code != 200:
                     return
 
@@ -443,7 +446,10 @@ def test_thirty_students_join_at_once(url: str) -> None:
 
 def test_restart_keeps_queue_sessions_and_runs(tmp_path: Path) -> None:
     data = tmp_path / "data"
-    srv = start_class_server(data, tmp_path)
+    # A confirm time longer than a restart on a loaded machine: Sol's offer must still be
+    # open when the restarted server first answers.
+    slow_confirm = {"confirm_s": "60"}
+    srv = start_class_server(data, tmp_path, **slow_confirm)
     url = srv.url
     try:
         p = join(url, "Pat")
@@ -460,7 +466,7 @@ def test_restart_keeps_queue_sessions_and_runs(tmp_path: Path) -> None:
         srv.proc.send_signal(signal.SIGKILL)  # a crash: no shutdown at all
         srv.proc.wait(10)
         beat.stop()
-    srv = start_class_server(data, tmp_path)
+    srv = start_class_server(data, tmp_path, **slow_confirm)
     url = srv.url
     try:
         snap = queue(url, tokens["Rae"])
