@@ -88,9 +88,4 @@ class ControllerChoice(BaseModel):
     def build(self, model: FlexLinkModel, dt: float, delay_s: float = 0.0) -> Controller:
         """The controller, designed on ``model`` for period ``dt`` [s] and the rig's known
         command-to-torque delay ``delay_s`` [s]."""
-        cls = self.controller_class
-        gains = self.resolved_gains()
-        if delay_s:
-            return cls(model, dt, gains, delay_s=delay_s)  # type: ignore[call-arg]
-        # Laws that do not know of a delay yet take none (delay_s = 0 is the old behaviour).
-        return cls(model, dt, gains)
+        return self.controller_class(model, dt, self.resolved_gains(), delay_s=delay_s)

@@ -198,6 +198,7 @@ def test_controller_choice_builds_with_defaults_for_omitted_gains() -> None:
     assert ctrl.gains.kv == ControllerChoice(name="strain_feedback").resolved_gains().kv
     assert set(controller_names()) >= {"joint_pd", "lqr", "passivity_pid", "strain_feedback"}
     assert ControllerChoice.model_validate({"name": "lqr", "gains": None}).gains == {}
+    assert c.build(model, 1e-3, delay_s=0.0015).delay_s == 0.0015  # the rig's known delay
 
 
 def test_run_metrics_of_a_short_record_do_not_raise() -> None:
