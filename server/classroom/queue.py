@@ -426,7 +426,16 @@ class ClassQueue:
         with self._lock:
             now = self._tick()
             mine, _ = self._find(token)
+            slot = self._s.slot
+            if mine is None and slot is not None and slot.lecturer and self.is_lecturer(token):
+                return slot  # the lecturer's own hold has no clock: nothing to renew
             if mine is None:
+                if self.is_lecturer(token):
+                    raise LeaseError(
+                        "forbidden",
+                        "the lecturer operates without a lease; POST /api/lease/preempt takes "
+                        "the rig",
+                    )
                 self.operator(token)  # raises the right 401/403
                 raise LeaseError("forbidden", "only the holder of the slot sends heartbeats")
             mine.last_seen = now

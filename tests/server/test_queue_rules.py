@@ -327,3 +327,37 @@ def test_lease_manager_view(clock: Clock) -> None:
     with pytest.raises(QueueError) as blocked:
         leases.acquire("Bob")  # revoked: not straight back
     assert blocked.value.code == "blocked"
+
+
+def test_class_code(clock: Clock) -> None:
+    q = ClassQueue(QueueConfig(class_code="flex-3B"), lecturer_token=LECTURER, clock=clock)
+    for code in (None, "flex-3b", "flex-3B\u00e9"):
+        with pytest.raises(QueueError) as refused:
+            q.join("Ann", code=code)
+        assert refused.value.status == 403 and refused.value.field == "code"
+        with pytest.raises(QueueError):
+            q.acquire("Ann", code=code)  # the old lease call needs it too
+    assert q.join("Ann", code="flex-3B")["position"] == 0
+    assert q.snapshot()["class_code_required"] is True
+
+
+def test_migrations_render_for_postgresql() -> None:
+    """The same migration as PostgreSQL DDL (Alembic's offline mode; no server needed): the
+    SQL stays within types both databases have."""
+    import io
+
+    from alembic import command
+    from alembic.config import Config
+
+    from server.db import MIGRATIONS_DIR
+
+    out = io.StringIO()
+    cfg = Config(output_buffer=out)
+    cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+    cfg.set_main_option("sqlalchemy.url", "postgresql://lab@localhost/flexlab")
+    command.upgrade(cfg, "head", sql=True)
+    ddl = out.getvalue()
+    for table in ("queue_entries", "queue_flags", "rejoin_blocks", "sessions", "session_runs"):
+        assert f"CREATE TABLE {table}" in ddl
+    assert "SERIAL" in ddl and "FLOAT" in ddl and "BOOLEAN" in ddl
+    assert "REFERENCES sessions (id)" in ddl
