@@ -1,16 +1,20 @@
-"""The fixed-rate control loop: read → estimate → control → supervise → write, every period.
+"""The fixed-rate control loop: read → estimate → control → supervise → write → publish.
 
 ``ControlLoop`` is the only thing that calls the backend's ``read``/``write`` and the
 controller's ``update``. Other threads talk to it through commands (choose a controller, set
-gains, set the reference, run, stop, e-stop, reset) that are validated in the caller's thread
-and applied atomically at the next cycle boundary, and they read samples from its lock-free
-``SampleRing``.
+gains, set the reference, run, stop, e-stop, reset, replace the rig). Everything a command
+computes — validating gains, designing an LQR or a Kalman filter, building a reference — is
+done in the caller's thread; the cycle only swaps a reference to the prebuilt object at its
+next boundary. Samples go out through the lock-free ``SampleRing``, one final row per cycle
+laid out by ``SampleSchema``: a reader may read up to ``ring.seq``.
 
 Two clocks, one cycle function:
 - real time (``start()``): a dedicated thread scheduled on absolute deadlines
   t₀ + k·period (no drift). It sleeps until shortly before the deadline and, if asked
   (``spin_s``), spins the last fraction of a millisecond. A cycle that ends past the next
-  deadline is an overrun; missed deadlines are skipped, never replayed in a burst.
+  deadline is an overrun; missed deadlines are skipped, never replayed in a burst. A cycle
+  that reaches its torque more than ``SafetyLimits.max_stall_s`` past its deadline (the
+  process was stopped, a read blocked) faults before writing.
 - virtual time (``virtual_time=True``, ``run_for(seconds)``): the same cycle, as fast as the
   machine allows, advancing the backend's clock one period per cycle. Offline experiments are
   therefore the same code as the live rig.
@@ -26,19 +30,33 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
+from .backend import Backend, BackendState
+from .controllers.base import Controller
+from .controllers.choice import ControllerChoice
 from .estimation import Estimator
+from .loop_handle import LoopStatus
 from .model import FlexLinkModel
 from .params import FlexLinkParams
+from .references import Reference, parse_reference_spec
 from .ring import SampleRing
 from .safety import Mode, SafetyLimits, Supervisor
-from .signals import Measurement, RefSample, SampleLayout
+from .signals import Measurement, Reading, RefSample, SampleSchema
 
-__all__ = ["ControlLoop", "LoopCommandError", "DEFAULT_CONTROLLER", "DEFAULT_REFERENCE"]
+__all__ = [
+    "ControlLoop",
+    "LoopCommandError",
+    "DEFAULT_CONTROLLER",
+    "DEFAULT_REFERENCE",
+    "build_controller",
+    "design_model",
+]
 
 DEFAULT_CONTROLLER: dict[str, Any] = {"name": "joint_pd", "gains": {}}
 DEFAULT_REFERENCE: dict[str, Any] = {"kind": "step", "amplitude": 0.0}
 _STATS_WINDOW = 60_000  # cycles kept for the timing percentiles (60 s at 1 kHz)
+_RTF_WINDOW = 1000  # cycles over which the real-time factor is measured
 
 
 class LoopCommandError(Exception):
@@ -54,48 +72,75 @@ class LoopCommandError(Exception):
 
 def _validation_error(exc: Exception, prefix: str) -> LoopCommandError:
     """A pydantic ValidationError (or ValueError) as an 'invalid' command error naming the field."""
-    errors = getattr(exc, "errors", None)
-    if callable(errors):
-        first = errors()[0]
-        loc = ".".join(str(p) for p in first.get("loc", ()))
-        field = f"{prefix}.{loc}" if loc else prefix
+    if isinstance(exc, ValidationError):
+        first = exc.errors()[0]
+        field = ".".join(str(p) for p in (prefix, *first.get("loc", ())) if p != "")
         return LoopCommandError("invalid", f"{field}: {first.get('msg', str(exc))}", field)
     return LoopCommandError("invalid", f"{prefix}: {exc}", prefix)
+
+
+def design_model(backend: Backend) -> FlexLinkModel:
+    """The model the estimator and controllers design on: the backend's own parameters (a sim
+    rig knows them) or the paper rig, with as many modes as the gauges can resolve (≤ 3)."""
+    params = backend.params or FlexLinkParams.paper()
+    return FlexLinkModel(params, min(3, backend.capabilities.n_gauges))
+
+
+def build_controller(
+    model: FlexLinkModel, dt: float, name: str, gains: dict[str, Any], delay_s: float = 0.0
+) -> Controller:
+    """Validate and design a controller (slow: may solve Riccati equations). Not real time.
+
+    Raises ``LoopCommandError``: "not_found" for an unknown name, "invalid" naming the gain.
+    """
+    if not isinstance(gains, dict):
+        raise LoopCommandError("invalid", "gains must be an object", "gains")
+    try:
+        choice = ControllerChoice(name=name, gains=gains)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        if tuple(first.get("loc", ())) == ("name",):
+            raise LoopCommandError("not_found", first["msg"], "name") from exc
+        raise _validation_error(exc, "") from exc
+    try:
+        return choice.build(model, dt, delay_s=delay_s)
+    except Exception as exc:  # a design failure (e.g. no stabilising solution)
+        raise _validation_error(exc, "gains") from exc
 
 
 class LoopStats:
     """Rolling timing statistics of the last cycles, one row per cycle in a ``SampleRing``.
 
     Row: (period error [s], execution time [s], cycles so far, overruns so far, status
-    version = commands applied + supervisor transitions, which tells a reader whether the rest
-    of the status can have changed without asking the loop). The loop writes; any thread — or,
-    with ``shared=True``, any process — summarises, so a ``LoopProcess`` parent computes the
-    percentiles itself instead of making the loop's process hold its GIL for them (over 60,000
-    cycles they take milliseconds).
+    version = commands applied + supervisor transitions, cycle start [s, monotonic]). The
+    version tells a reader whether the rest of the status can have changed without asking the
+    loop. The loop writes; any thread — or, with ``shared=True``, any process — summarises, so
+    a ``LoopProcess`` parent computes the percentiles itself instead of making the loop's
+    process hold its GIL for them (over 60,000 cycles they take milliseconds).
     """
 
-    WIDTH = 5
+    WIDTH = 6
 
     def __init__(self, shared: bool = False, ring: SampleRing | None = None) -> None:
         self.ring = ring or SampleRing(_STATS_WINDOW + 8, self.WIDTH, shared=shared)
         self._row = np.zeros(self.WIDTH)
-        self.overruns = 0
+        self._overruns = 0
 
     @classmethod
     def attach(cls, shm_name: str) -> LoopStats:
         return cls(ring=SampleRing.attach(shm_name, _STATS_WINDOW + 8, cls.WIDTH))
 
     def record(
-        self, period_error: float, exec_time: float, overran: bool, version: int = 0
+        self, period_error: float, exec_time: float, overran: bool, version: int, start: float
     ) -> None:
-        if overran:
-            self.overruns += 1
+        self._overruns += overran
         row = self._row
         row[0] = period_error
         row[1] = exec_time
         row[2] = self.ring.seq + 1
-        row[3] = self.overruns
+        row[3] = self._overruns
         row[4] = version
+        row[5] = start
         self.ring.append(row)
 
     def version(self) -> int:
@@ -110,22 +155,21 @@ class LoopStats:
             "cycles": int(rows[-1, 2]) if len(rows) else cycles,
             "overruns": int(rows[-1, 3]) if len(rows) else 0,
         }
-        if len(rows) == 0:
-            for key in ("period_error", "exec_time"):
-                for q in ("p50", "p99", "max"):
-                    out[f"{key}_{q}_s"] = 0.0
-            return out
-        pe = np.abs(rows[:, 0])
-        ex = rows[:, 1]
-        p50, p99 = np.percentile(pe, (50, 99))
-        out["period_error_p50_s"] = float(p50)
-        out["period_error_p99_s"] = float(p99)
-        out["period_error_max_s"] = float(pe.max())
-        p50, p99 = np.percentile(ex, (50, 99))
-        out["exec_time_p50_s"] = float(p50)
-        out["exec_time_p99_s"] = float(p99)
-        out["exec_time_max_s"] = float(ex.max())
+        for key, col in (("period_error", np.abs(rows[:, 0])), ("exec_time", rows[:, 1])):
+            p50, p99, top = (
+                (*np.percentile(col, (50, 99)), col.max()) if len(rows) else (0.0, 0.0, 0.0)
+            )
+            out[f"{key}_p50_s"] = float(p50)
+            out[f"{key}_p99_s"] = float(p99)
+            out[f"{key}_max_s"] = float(top)
         return out
+
+    def realtime_factor(self, dt: float) -> float:
+        """Loop seconds per wall second over the last ``_RTF_WINDOW`` cycles (0 before two)."""
+        rows, _ = self.ring.read_since(self.ring.seq - _RTF_WINDOW)
+        if len(rows) < 2 or rows[-1, 5] <= rows[0, 5]:
+            return 0.0
+        return float((len(rows) - 1) * dt / (rows[-1, 5] - rows[0, 5]))
 
     def close(self) -> None:
         self.ring.close()
@@ -137,10 +181,10 @@ class ControlLoop:
     Parameters
     ----------
     backend:
-        A ``hw.base.HardwareBackend`` (configured here if it is not yet).
+        A ``Backend`` (configured here if it is not yet).
     model:
         The design model the estimator and controllers use (what the rig is believed to be).
-        Default: the backend's ``params`` (or the paper rig) with 3 modes.
+        Default: ``design_model(backend)``.
     rate_hz:
         Loop rate [Hz].
     virtual_time:
@@ -157,7 +201,7 @@ class ControlLoop:
 
     def __init__(
         self,
-        backend,
+        backend: Backend,
         model: FlexLinkModel | None = None,
         *,
         rate_hz: float = 1000.0,
@@ -176,24 +220,22 @@ class ControlLoop:
         self.dt = 1.0 / self.rate_hz
         self.virtual_time = virtual_time
         self.spin_s = float(spin_s)
-        #: an object with an int ``.value`` (e.g. multiprocessing.Value): nonzero → e-stop
         self._estop_flag = estop_flag
         self.backend = backend
-        if backend.state.value == "unconfigured":
+        if backend.state is BackendState.UNCONFIGURED:
             backend.configure()
         caps = backend.capabilities
-        params: FlexLinkParams = getattr(backend, "params", None) or FlexLinkParams.paper()
-        self.model = model or FlexLinkModel(params, min(3, caps.n_gauges))
+        self.model = model or design_model(backend)
         self.estimator = Estimator(self.model, self.dt)
-        self.layout = SampleLayout(caps.n_gauges, self.estimator.n_modal)
+        self.schema = SampleSchema(caps.n_gauges, self.estimator.n_modal)
         self.ring = SampleRing(
-            max(16, int(ring_seconds * self.rate_hz)), self.layout.width, shared=shared_ring
+            max(16, int(ring_seconds * self.rate_hz)), self.schema.width, shared=shared_ring
         )
         self.limits = limits or SafetyLimits(torque_limit_nm=caps.torque_limit_nm)
-        self.supervisor = Supervisor(self.limits)
+        self.supervisor = Supervisor(self.limits, dt=self.dt)
         self._stats = LoopStats(shared=shared_ring)
-        self._row = np.zeros(self.layout.width)
-        self._idx = self.layout.index
+        self._row = np.zeros(self.schema.width)
+        self._col = _Columns(self.schema)
         # Command queue: closures applied at the next cycle boundary in the loop thread.
         self._commands: collections.deque[tuple[Callable[[], Any], dict]] = collections.deque()
         self._commands_applied = 0
@@ -201,57 +243,59 @@ class ControlLoop:
         self._stop_flag = threading.Event()
         self._closed = False
         self._t = 0.0  # loop time [s]
+        self._deadline: float | None = None  # this cycle's deadline [s, monotonic]; real time
         self._last_torque = 0.0
         self._last_ref = RefSample()
         self._last_reading_t: float | None = None
         self._same_reading = 0
-        self._run = {"id": 0, "start_seq": 0, "end_seq": None, "duration_s": None, "t0": 0.0}
-        self._run_count = 0
+        self._run: dict[str, Any] = {
+            "id": 0,
+            "start_seq": 0,
+            "end_seq": None,
+            "duration_s": None,
+            "t0": 0.0,
+        }
         self._backend_error = ""
         ctrl_spec = controller or DEFAULT_CONTROLLER
-        self._controller_spec: dict[str, Any] = {}
         self._controller = self._build_controller(ctrl_spec["name"], ctrl_spec.get("gains", {}))
-        self._controller_spec = {
-            "name": ctrl_spec["name"],
-            "gains": self._controller.gains.model_dump(),
-        }
-        ref_spec = reference or DEFAULT_REFERENCE
-        self._reference, self._reference_spec = self._build_reference(ref_spec)
+        self._controller_spec = self._spec_of(self._controller)
+        self._reference, self._reference_spec = self._build_reference(
+            reference or DEFAULT_REFERENCE
+        )
+
+    @property
+    def layout(self) -> SampleSchema:
+        """Old name of ``schema`` (kept until server/ and tests moved)."""
+        return self.schema
 
     # --- building blocks (caller's thread) -----------------------------------------------
-    def _build_controller(self, name: str, gains: dict[str, Any]):
-        from .controllers import controller_classes
+    @property
+    def delay_s(self) -> float:
+        """The backend's known command-to-torque delay [s], handed to every controller."""
+        return self.backend.capabilities.transport_delay_s
 
-        classes = controller_classes()
-        if not isinstance(name, str) or name not in classes:
-            raise LoopCommandError(
-                "not_found", f"unknown controller {name!r}; choose from {sorted(classes)}", "name"
-            )
-        if not isinstance(gains, dict):
-            raise LoopCommandError("invalid", "gains must be an object", "gains")
-        cls = classes[name]
-        try:
-            return cls(self.model, self.dt, cls.Gains.model_validate(gains))
-        except LoopCommandError:
-            raise
-        except Exception as exc:  # pydantic.ValidationError or a design failure
-            raise _validation_error(exc, "gains") from exc
+    def _build_controller(self, name: str, gains: dict[str, Any]) -> Controller:
+        return build_controller(self.model, self.dt, name, gains, self.delay_s)
 
-    def _build_reference(self, spec: dict[str, Any]):
-        from .references import make_reference
+    @staticmethod
+    def _spec_of(ctrl: Controller) -> dict[str, Any]:
+        return {"name": ctrl.name, "gains": ctrl.gains.model_dump()}
 
+    def _build_reference(self, spec: dict[str, Any]) -> tuple[Reference, dict[str, Any]]:
         if not isinstance(spec, dict):
             raise LoopCommandError("invalid", "reference must be an object", "reference")
         try:
-            ref = make_reference(spec, model=self.model, loop_rate_hz=self.rate_hz)
-        except KeyError as exc:
-            raise LoopCommandError("not_found", str(exc).strip("'\""), "kind") from exc
+            parsed = parse_reference_spec(spec)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            if first.get("type") in ("union_tag_invalid", "union_tag_not_found"):
+                raise LoopCommandError("not_found", first["msg"], "kind") from exc
+            raise _validation_error(exc, "reference") from exc
+        try:
+            ref = parsed.build(self.model, loop_rate_hz=self.rate_hz)
         except Exception as exc:
             raise _validation_error(exc, "reference") from exc
-        clean = spec.model_dump() if hasattr(spec, "model_dump") else dict(spec)
-        if hasattr(ref, "spec"):
-            clean = ref.spec
-        return ref, clean
+        return ref, parsed.model_dump()
 
     # --- commands (any thread) -----------------------------------------------------------
     def _submit(self, apply: Callable[[], Any], timeout_s: float = 2.0) -> Any:
@@ -269,25 +313,18 @@ class ControlLoop:
             raise box["error"]
         return box.get("result")
 
-    def _apply_commands(self) -> None:
-        while self._commands:
-            apply, box = self._commands.popleft()
-            try:
-                box["result"] = apply()
-            except Exception as exc:  # noqa: BLE001 - handed back to the caller
-                box["error"] = exc
-            self._commands_applied += 1
-            box["done"].set()
-
     def set_controller(self, name: str, gains: dict[str, Any] | None = None) -> dict[str, Any]:
         """Choose a controller; while running the switch is bumpless."""
-        new = self._build_controller(name, gains or {})
+        return self.install_controller(self._build_controller(name, gains or {}))
+
+    def install_controller(self, new: Controller) -> dict[str, Any]:
+        """Switch to a prebuilt controller (designed on this loop's model, rate and delay)."""
 
         def apply() -> dict[str, Any]:
             if self.supervisor.mode is Mode.RUNNING:
                 new.bumpless_from(self.estimator.measurement, self._last_ref, self._last_torque)
             self._controller = new
-            self._controller_spec = {"name": name, "gains": new.gains.model_dump()}
+            self._controller_spec = self._spec_of(new)
             return dict(self._controller_spec)
 
         return self._submit(apply)
@@ -301,12 +338,16 @@ class ControlLoop:
             commit = ctrl.prepare_gains(**gains)  # validation and design, in this thread
         except Exception as exc:
             raise _validation_error(exc, "gains") from exc
+        return self.commit_gains(ctrl, commit)
+
+    def commit_gains(self, ctrl: Controller, commit: Callable[[], None]) -> dict[str, Any]:
+        """Apply a prepared gain change of ``ctrl`` at the next boundary (if it is still live)."""
 
         def apply() -> dict[str, Any]:
             if self._controller is not ctrl:
                 raise LoopCommandError("conflict", "the controller changed meanwhile")
             commit()
-            self._controller_spec = {"name": ctrl.name, "gains": ctrl.gains.model_dump()}
+            self._controller_spec = self._spec_of(ctrl)
             return dict(self._controller_spec)
 
         return self._submit(apply)
@@ -344,9 +385,8 @@ class ControlLoop:
                 raise LoopCommandError("conflict", f"backend cannot activate: {exc}") from exc
             self._controller.reset()
             sup.start(self._t)
-            self._run_count += 1
             self._run = {
-                "id": self._run_count,
+                "id": self._run["id"] + 1,
                 "start_seq": self.ring.seq,
                 "end_seq": None,
                 "duration_s": duration_s,
@@ -359,7 +399,7 @@ class ControlLoop:
     def stop(self) -> dict[str, Any]:
         def apply() -> dict[str, Any]:
             self.supervisor.stop(self._t, "stop")
-            self._after_supervision()
+            self._leave_running()
             return self.run_info()
 
         return self._submit(apply)
@@ -369,7 +409,7 @@ class ControlLoop:
 
         def apply() -> dict[str, Any]:
             self.supervisor.estop(self._t)
-            self._after_supervision()
+            self._leave_running()
             return {"mode": self.supervisor.mode.name}
 
         if self._closed:
@@ -389,7 +429,7 @@ class ControlLoop:
         """FAULT/ESTOP → IDLE; reconfigures a backend that is in ERROR."""
 
         def apply() -> dict[str, Any]:
-            if self.backend.state.value == "error":
+            if self.backend.state is BackendState.ERROR:
                 try:
                     self.backend.configure()
                 except Exception as exc:
@@ -402,29 +442,44 @@ class ControlLoop:
 
         return self._submit(apply)
 
-    def replace_backend(self, backend) -> dict[str, Any]:
-        """Swap the backend (e.g. a sim rig with new parameters); only while not RUNNING."""
+    def replace_backend(self, factory: Callable[[], Backend]) -> dict[str, Any]:
+        """Swap the backend for ``factory()`` (e.g. a sim rig with new parameters); only while
+        not RUNNING. The new backend, model, estimator and controller are built here."""
+        if self.supervisor.mode is Mode.RUNNING:
+            raise LoopCommandError("conflict", "cannot change the rig while running")
+        # A backend object (not callable) is still accepted until server/ passes factories.
+        backend = factory() if callable(factory) else factory
+        try:
+            if backend.state is BackendState.UNCONFIGURED:
+                backend.configure()
+            if backend.capabilities.n_gauges != self.schema.n_gauges:
+                raise LoopCommandError("invalid", "the new backend has another number of gauges")
+            model = FlexLinkModel(backend.params or self.model.params, self.model.n_modes)
+            estimator = Estimator(model, self.dt)
+            spec = self._controller_spec
+            controller = build_controller(
+                model, self.dt, spec["name"], spec["gains"], backend.capabilities.transport_delay_s
+            )
+        except BaseException:
+            backend.close()
+            raise
 
-        def apply() -> dict[str, Any]:
+        def apply() -> Backend:
             if self.supervisor.mode is Mode.RUNNING:
                 raise LoopCommandError("conflict", "cannot change the rig while running")
-            if backend.state.value == "unconfigured":
-                backend.configure()
-            if backend.capabilities.n_gauges != self.layout.n_gauges:
-                raise LoopCommandError("invalid", "the new backend has another number of gauges")
             old = self.backend
-            self.backend = backend
-            params = getattr(backend, "params", None)
-            if params is not None:
-                self.model = FlexLinkModel(params, self.model.n_modes)
-                self.estimator = Estimator(self.model, self.dt)
-                name = self._controller_spec["name"]
-                self._controller = self._build_controller(name, self._controller_spec["gains"])
+            self.backend, self.model, self.estimator = backend, model, estimator
+            self._controller = controller
             self._last_reading_t = None
-            old.close()
-            return {"backend": backend.capabilities.to_dict()}
+            return old
 
-        return self._submit(apply)
+        try:
+            old = self._submit(apply)
+        except BaseException:
+            backend.close()
+            raise
+        old.close()  # outside the cycle: closing a port may take a while
+        return {"backend": backend.capabilities.to_dict()}
 
     # --- status (any thread) -------------------------------------------------------------
     def run_info(self) -> dict[str, Any]:
@@ -435,129 +490,183 @@ class ControlLoop:
         """Shared-memory name of the timing statistics (``shared_ring=True``), else None."""
         return self._stats.ring.shm_name
 
-    def status(self, timing: bool = True) -> dict[str, Any]:
+    @property
+    def alive(self) -> bool:
+        """Cycles are being run: the real-time thread lives, or virtual time (run_for)."""
+        if self._closed:
+            return False
+        return self.virtual_time or (self._thread is not None and self._thread.is_alive())
+
+    def status(self, timing: bool = True) -> LoopStatus:
         """Mode, controller, reference, run, backend, limits and (``timing``) loop timing."""
         sup = self.supervisor
-        return {
-            "mode": sup.mode.name,
-            "reason": sup.reason,
-            "controller": dict(self._controller_spec),
-            "reference": dict(self._reference_spec),
-            "timing": self._stats.summary(self.rate_hz) if timing else {},
-            "transitions": [tr.to_dict() for tr in list(sup.transitions)],
-            "run": self.run_info(),
-            "backend": {**self.backend.capabilities.to_dict(), "state": self.backend.state.value},
-            "backend_error": self._backend_error,
-            "limits": self.limits.to_dict(),
-            "t": self._t,
-            "virtual_time": self.virtual_time,
-        }
+        return LoopStatus(
+            alive=self.alive,
+            mode=sup.mode.name,
+            reason=sup.reason,
+            controller=dict(self._controller_spec),
+            reference=dict(self._reference_spec),
+            timing=self._stats.summary(self.rate_hz) if timing else {},
+            transitions=[tr.to_dict() for tr in list(sup.transitions)],
+            run=self.run_info(),
+            backend={**self.backend.capabilities.to_dict(), "state": self.backend.state.value},
+            backend_error=self._backend_error,
+            limits=self.limits.to_dict(),
+            t=self._t,
+            virtual_time=self.virtual_time,
+            realtime_factor=self._stats.realtime_factor(self.dt) if timing else 0.0,
+            thermal_load=sup.thermal.load,
+        )
 
     @property
     def mode(self) -> Mode:
         return self.supervisor.mode
 
     @property
-    def controller(self):
+    def controller(self) -> Controller:
         return self._controller
 
     # --- the cycle (loop thread) ---------------------------------------------------------
-    def _after_supervision(self) -> None:
-        """Leave ACTIVE when the supervisor left RUNNING (writes the safe command)."""
-        if self.supervisor.mode is not Mode.RUNNING:
-            if self._run["end_seq"] is None and self._run["id"] > 0:
-                self._run["end_seq"] = self.ring.seq
-            if self.backend.state.value == "active":
-                try:
-                    self.backend.deactivate()
-                except Exception as exc:  # noqa: BLE001
-                    self._backend_error = str(exc)
+    def _cycle(self, period_error: float) -> None:
+        """One cycle at loop time self._t. Real-time path."""
+        started = time.perf_counter()
+        self._take_commands()
+        reading = self._read()
+        m = self._estimate(reading)
+        ref, wanted = self._control(m)
+        torque = self._supervise(m, ref, wanted)
+        torque = self._write(torque)
+        self._publish(m, ref, wanted, torque, period_error, time.perf_counter() - started)
 
-    def _cycle(self, period_error: float, started: float) -> None:
-        """One cycle at loop time self._t; ``started`` is its perf_counter start. Real-time path."""
+    def _take_commands(self) -> None:
+        """The out-of-band e-stop flag, then queued commands (each only swaps references)."""
         flag = self._estop_flag
         if flag is not None and flag.value:
-            # Out-of-band e-stop (set by another process without waiting for a command slot).
-            flag.value = 0
+            flag.value = 0  # set by another process without waiting for a command slot
             self.supervisor.estop(self._t, "emergency stop")
-        self._apply_commands()
-        sup = self.supervisor
-        t = self._t
-        m: Measurement = self.estimator.measurement
+        while self._commands:
+            apply, box = self._commands.popleft()
+            try:
+                box["result"] = apply()
+            except Exception as exc:  # noqa: BLE001 - handed back to the caller
+                box["error"] = exc
+            self._commands_applied += 1
+            box["done"].set()
+
+    def _read(self) -> Reading | None:
         try:
-            reading = self.backend.read()
+            return self.backend.read()
         except Exception as exc:  # noqa: BLE001 - any backend failure → FAULT, safe state
-            if not self._backend_error:
-                self._backend_error = f"{type(exc).__name__}: {exc}"
-            sup.fault(t, f"backend: {self._backend_error}")
+            self._backend_failed(exc)
+            return None
+
+    def _backend_failed(self, exc: Exception) -> None:
+        if not self._backend_error:
+            self._backend_error = f"{type(exc).__name__}: {exc}"
+        self.supervisor.fault(self._t, f"backend: {self._backend_error}")
+
+    def _estimate(self, reading: Reading | None) -> Measurement:
+        """Update the estimates; a missing or repeated (stale) reading marks them invalid."""
+        if reading is None:
+            m = self.estimator.measurement
             m.valid = False
-            reading = None
-        if reading is not None:
-            m = self.estimator.update(reading)
-            if self._last_reading_t is not None and reading.t == self._last_reading_t:
-                self._same_reading += 1
-                if self._same_reading > self.limits.stale_periods:
-                    m.valid = False
-            else:
-                self._same_reading = 0
-            self._last_reading_t = reading.t
+            return m
+        m = self.estimator.update(reading)
+        if reading.t == self._last_reading_t:
+            self._same_reading += 1
+            if self._same_reading > self.limits.stale_periods:
+                m.valid = False
+        else:
+            self._same_reading = 0
+        self._last_reading_t = reading.t
+        return m
+
+    def _control(self, m: Measurement) -> tuple[RefSample, float]:
+        """The reference at run time and the controller's torque (0 unless RUNNING)."""
+        sup = self.supervisor
         running = sup.mode is Mode.RUNNING
-        t_run = t - self._run["t0"]
+        t_run = self._t - self._run["t0"]
         ref = self._reference.evaluate(t_run if running else 0.0)
-        wanted = 0.0
-        if running:
-            duration = self._run["duration_s"]
-            if duration is not None and t_run >= duration - 1e-9:
-                sup.stop(t, "run complete")
-                running = False
-            else:
-                try:
-                    wanted = float(self._controller.update(m, ref))
-                except Exception as exc:  # noqa: BLE001
-                    sup.fault(t, f"controller error: {type(exc).__name__}: {exc}")
-                    wanted = 0.0
-        torque = sup.check(t, m, wanted) if running else 0.0
-        if sup.mode is Mode.RUNNING:
+        if not running:
+            return ref, 0.0
+        duration = self._run["duration_s"]
+        if duration is not None and t_run >= duration - 1e-9:
+            sup.stop(self._t, "run complete")
+            return ref, 0.0
+        try:
+            return ref, float(self._controller.update(m, ref))
+        except Exception as exc:  # noqa: BLE001
+            sup.fault(self._t, f"controller error: {type(exc).__name__}: {exc}")
+            return ref, 0.0
+
+    def _supervise(self, m: Measurement, ref: RefSample, wanted: float) -> float:
+        """The torque allowed this cycle: limits, stall, oscillation and I²t checks."""
+        sup, t = self.supervisor, self._t
+        if self._deadline is not None:
+            sup.check_stall(t, time.monotonic() - self._deadline)
+        torque = sup.check(t, m, wanted)
+        sup.observe(t, wanted, torque, ref)
+        return torque if sup.mode is Mode.RUNNING else 0.0
+
+    def _write(self, torque: float) -> float:
+        """Command the torque while RUNNING; otherwise leave the backend's active state."""
+        if self.supervisor.mode is Mode.RUNNING:
             try:
                 self.backend.write(torque)
             except Exception as exc:  # noqa: BLE001
                 self._backend_error = f"{type(exc).__name__}: {exc}"
-                sup.fault(t, f"backend: {self._backend_error}")
-                torque = 0.0
-        if sup.mode is not Mode.RUNNING:
+                self.supervisor.fault(self._t, f"backend: {self._backend_error}")
+        if self.supervisor.mode is not Mode.RUNNING:
             torque = 0.0
-            self._after_supervision()
+            self._leave_running()
         self._last_torque = torque
-        self._last_ref = ref
-        self._write_sample(m, ref, wanted, torque, period_error)
+        return torque
 
-    def _write_sample(
-        self, m: Measurement, ref: RefSample, wanted: float, torque: float, pe: float
-    ):
-        row, ix, lay = self._row, self._idx, self.layout
-        row[0] = self._t
-        row[1] = m.hub_angle
-        row[2] = m.hub_rate
-        row[3] = m.tip_deflection
-        row[4] = m.tip_angle
-        row[5] = m.root_moment
-        row[lay.strain_slice] = m.strains
-        row[lay.modal_slice] = m.modal
-        row[ix["torque"]] = torque
-        row[ix["torque_requested"]] = wanted
-        row[ix["reference"]] = ref.value
-        row[ix["reference_rate"]] = ref.rate
-        row[ix["mode"]] = int(self.supervisor.mode)
-        row[ix["period_error"]] = pe
+    def _leave_running(self) -> None:
+        """Close the run and deactivate (safe command) once the supervisor left RUNNING."""
+        if self.supervisor.mode is Mode.RUNNING:
+            return
+        if self._run["end_seq"] is None and self._run["id"] > 0:
+            self._run["end_seq"] = self.ring.seq
+        if self.backend.state is BackendState.ACTIVE:
+            try:
+                self.backend.deactivate()
+            except Exception as exc:  # noqa: BLE001
+                self._backend_error = str(exc)
+
+    def _publish(
+        self,
+        m: Measurement,
+        ref: RefSample,
+        wanted: float,
+        torque: float,
+        period_error: float,
+        exec_time: float,
+    ) -> None:
+        """Write the cycle's final row (through the schema's indices) and publish it."""
+        row, c = self._row, self._col
+        row[c.t] = self._t
+        row[c.hub_angle] = m.hub_angle
+        row[c.hub_rate] = m.hub_rate
+        row[c.tip_deflection] = m.tip_deflection
+        row[c.tip_angle] = m.tip_angle
+        row[c.root_moment] = m.root_moment
+        row[c.strains] = m.strains
+        row[c.modal] = m.modal
+        row[c.torque] = torque
+        row[c.torque_requested] = wanted
+        row[c.reference] = ref.value
+        row[c.reference_rate] = ref.rate
+        row[c.mode] = int(self.supervisor.mode)
+        row[c.exec_time] = exec_time
+        row[c.period_error] = period_error
+        self._last_ref = ref
         self.ring.append(row)
 
-    def _finish_cycle(self, exec_time: float, period_error: float, overran: bool) -> None:
-        # exec_time of this cycle is only known after the row was written: patch it in.
-        self.ring._rows[(self.ring.seq - 1) % self.ring.capacity, self._idx["exec_time"]] = (
-            exec_time
-        )
+    def _account(self, exec_time: float, period_error: float, overran: bool, start: float) -> None:
+        """After publishing: timing statistics and the overrun rules."""
         version = self._commands_applied + self.supervisor.transition_count
-        self._stats.record(period_error, exec_time, overran, version)
+        self._stats.record(period_error, exec_time, overran, version, start)
         self.supervisor.record_cycle(self._t, overran)
 
     # --- virtual time --------------------------------------------------------------------
@@ -571,9 +680,9 @@ class ControlLoop:
         clock = time.perf_counter
         for _ in range(n):
             start = clock()
-            self._cycle(0.0, start)
+            self._cycle(0.0)
             self.backend.advance(self.dt)
-            self._finish_cycle(clock() - start, 0.0, False)
+            self._account(clock() - start, 0.0, False, start)
             self._t += self.dt
 
     # --- real time -----------------------------------------------------------------------
@@ -601,16 +710,16 @@ class ControlLoop:
                 while clock() < next_deadline:
                     pass
                 start = clock()
-                period_error = start - next_deadline
                 self._t = next_deadline - t0 - period
-                self._cycle(period_error, time.perf_counter())
+                self._deadline = next_deadline
+                self._cycle(start - next_deadline)
                 end = clock()
+                late = start - next_deadline
                 next_deadline += period
                 overran = end > next_deadline
                 if overran:
-                    missed = math.ceil((end - next_deadline) / period)
-                    next_deadline += missed * period
-                self._finish_cycle(end - start, period_error, overran)
+                    next_deadline += math.ceil((end - next_deadline) / period) * period
+                self._account(end - start, late, overran, start)
         except BaseException as exc:  # noqa: BLE001 - any escape → safe state
             self._backend_error = f"loop crashed: {type(exc).__name__}: {exc}"
             self.supervisor.fault(self._t, self._backend_error)
@@ -644,3 +753,25 @@ class ControlLoop:
 
     def __exit__(self, *exc: object) -> None:
         self.shutdown()
+
+
+class _Columns:
+    """Column indices of the schema, looked up once (the cycle writes through them)."""
+
+    def __init__(self, schema: SampleSchema) -> None:
+        ix = schema.index
+        self.t = ix["t"]
+        self.hub_angle = ix["hub_angle"]
+        self.hub_rate = ix["hub_rate"]
+        self.tip_deflection = ix["tip_deflection"]
+        self.tip_angle = ix["tip_angle"]
+        self.root_moment = ix["root_moment"]
+        self.strains = schema.strain_slice
+        self.modal = schema.modal_slice
+        self.torque = ix["torque"]
+        self.torque_requested = ix["torque_requested"]
+        self.reference = ix["reference"]
+        self.reference_rate = ix["reference_rate"]
+        self.mode = ix["mode"]
+        self.exec_time = ix["exec_time"]
+        self.period_error = ix["period_error"]

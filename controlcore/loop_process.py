@@ -4,109 +4,122 @@ Why a process: measured on this machine (bench/RESULTS.md, "Control loop"), ``ti
 overshoots by ~0.1 ms typically and ~1 ms at p99, so a 1 kHz loop has to spin the last part
 of each period; and a spinning thread inside the server would keep the GIL from uvicorn and
 viser (and they from it) for up to the 5 ms switch interval. In a process of its own the loop
-spins on its own core, the server keeps the other.
+spins on its own core (``realtime.claim_cpu``), the server keeps the other.
 
-``LoopProcess`` offers the same methods as ``ControlLoop`` (set_controller, set_gains,
-set_reference, run, stop, estop, reset, status, replace_backend, shutdown, ring, layout), so
-the server does not care which one it holds. Commands travel over a pipe and are applied by the
-child's loop at a cycle boundary; samples come back through a ``SampleRing`` in shared memory,
-read without locks. If the child dies, the parent reports FAULT and ``reset()`` starts a new
-child; on a physical rig the device's own watchdog has zeroed the torque within 50 ms.
+``LoopProcess`` implements ``LoopHandle`` like ``ControlLoop``. Commands travel over a pipe and
+are applied by the child's loop at a cycle boundary; samples come back through a
+``SampleRing`` in shared memory, read without locks. A controller is designed here, in the
+parent (gains validated, LQR/Kalman solved), and handed over pickled without its model (the
+child substitutes its own), so the child's command thread only unpickles small arrays and the
+cycle swaps a reference. If the child dies, ``status()`` says so (alive False, FAULT, the exit
+signal), the parent appends a FAULT row to the ring for the stream, and ``reset()`` starts a
+new child with the controller and reference that were live; on a physical rig the device's
+own watchdog has zeroed the torque within 50 ms.
 """
 
 from __future__ import annotations
 
-import gc
+import dataclasses
+import io
 import multiprocessing as mp
-import os
-import sys
+import pickle
+import signal
 import threading
 import time
 import traceback
 from collections.abc import Callable
 from typing import Any
 
-from .loop import ControlLoop, LoopCommandError, LoopStats
+from . import realtime
+from .backend import Backend
+from .controllers.base import Controller
+from .loop import ControlLoop, LoopCommandError, LoopStats, _validation_error, build_controller
+from .loop_handle import LoopStatus
 from .model import FlexLinkModel
 from .params import FlexLinkParams
 from .ring import SampleRing
 from .safety import Mode
-from .signals import SampleLayout
+from .signals import SampleSchema
 
 __all__ = ["LoopProcess"]
 
 _CTX = mp.get_context("spawn")  # fork is unsafe beside uvicorn's and viser's threads
-_SWITCH_INTERVAL_S = 2e-4
 _READ_ONLY = frozenset({"status"})  # the calls that change nothing in the loop
+_CHILD_METHODS = frozenset(
+    {"install_controller", "set_reference", "run", "stop", "estop", "reset", "status"}
+)
+_MODEL_TOKEN = "design-model"
+
+
+class _Pickler(pickle.Pickler):
+    """Pickles a controller without its design model (the child has an equal one)."""
+
+    def __init__(self, file: io.BytesIO, model: FlexLinkModel) -> None:
+        super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
+        self._model = model
+
+    def persistent_id(self, obj: Any) -> str | None:
+        return _MODEL_TOKEN if obj is self._model else None
+
+
+class _Unpickler(pickle.Unpickler):
+    def __init__(self, data: bytes, model: FlexLinkModel) -> None:
+        super().__init__(io.BytesIO(data))
+        self._model = model
+
+    def persistent_load(self, pid: Any) -> Any:
+        if pid != _MODEL_TOKEN:
+            raise pickle.UnpicklingError(f"unknown persistent id {pid!r}")
+        return self._model
+
+
+def _dumps(obj: Any, model: FlexLinkModel) -> bytes:
+    buf = io.BytesIO()
+    _Pickler(buf, model).dump(obj)
+    return buf.getvalue()
+
+
+def _ready_info(loop: ControlLoop) -> dict[str, Any]:
+    return {
+        "shm_name": loop.ring.shm_name,
+        "capacity": loop.ring.capacity,
+        "n_gauges": loop.schema.n_gauges,
+        "n_modal": loop.schema.n_modal,
+        "params": loop.model.params.to_dict(),
+        "n_modes": loop.model.n_modes,
+        "stats_shm_name": loop.stats_shm_name,
+        "rate_hz": loop.rate_hz,
+        "delay_s": loop.delay_s,
+        "controller": loop.status(timing=False).controller,
+    }
 
 
 def _child_main(
     conn, backend_factory, loop_kwargs: dict[str, Any], cpu: int | None, estop_flag: Any
 ) -> None:
     """The loop process: build backend + loop, then serve commands until told to stop."""
-    if cpu is not None:
-        # A core of its own, and a higher weight than the server's threads (needs root;
-        # without it the loop still runs, only less protected).
-        try:
-            os.sched_setaffinity(0, {cpu})
-        except OSError:
-            pass
-        try:
-            os.setpriority(os.PRIO_PROCESS, 0, -10)
-        except OSError:
-            pass
-    # The command thread and the loop thread share this process's GIL and this one CPU (on
-    # another CPU the command thread, holding the GIL, gets preempted by the server's threads
-    # and stalls the loop for milliseconds). A command that computes (building a controller,
-    # say) holds the GIL for at most this long before the loop takes it back.
-    sys.setswitchinterval(_SWITCH_INTERVAL_S)
+    realtime.setup_loop_process(cpu)
     try:
         backend = backend_factory()
         loop = ControlLoop(backend, shared_ring=True, estop_flag=estop_flag, **loop_kwargs)
     except Exception as exc:  # noqa: BLE001 - reported to the parent
         conn.send(("fatal", f"{type(exc).__name__}: {exc}"))
         return
-    params = getattr(backend, "params", None)
-    conn.send(
-        (
-            "ready",
-            {
-                "shm_name": loop.ring.shm_name,
-                "capacity": loop.ring.capacity,
-                "n_gauges": loop.layout.n_gauges,
-                "n_modal": loop.layout.n_modal,
-                "params": params.to_dict() if params is not None else None,
-                "n_modes": loop.model.n_modes,
-                "stats_shm_name": loop.stats_shm_name,
-                "rate_hz": loop.rate_hz,
-            },
-        )
-    )
-    # Everything built so far lives as long as the process: move it out of the collector's
-    # sight, so that a collection triggered by a command's garbage scans only young objects
-    # (a full collection over numpy/scipy/pydantic's objects holds the GIL for ~10 ms).
-    gc.collect()
-    gc.freeze()
+    conn.send(("ready", _ready_info(loop)))
+    realtime.freeze_heap()
     loop.start()
     try:
         while True:
             try:
-                msg = conn.recv()
+                data = conn.recv_bytes()
             except (EOFError, OSError):
                 break  # parent gone: leave the rig safe
-            req, method, args, kwargs = msg
+            req, method, args, kwargs = _Unpickler(data, loop.model).load()
             if method == "shutdown":
                 conn.send((req, "ok", None))
                 break
             try:
-                if method == "replace_backend":
-                    new = args[0]()
-                    result = loop.replace_backend(new)
-                    params = getattr(new, "params", None)
-                    result["params"] = params.to_dict() if params is not None else None
-                else:
-                    result = getattr(loop, method)(*args, **kwargs)
-                conn.send((req, "ok", result))
+                conn.send((req, "ok", _serve(loop, method, args, kwargs)))
             except LoopCommandError as exc:
                 conn.send((req, "cmd_error", (exc.code, exc.message, exc.field)))
             except Exception as exc:  # noqa: BLE001
@@ -116,27 +129,56 @@ def _child_main(
         loop.release_shared_memory()
 
 
+def _serve(loop: ControlLoop, method: str, args: tuple, kwargs: dict[str, Any]) -> Any:
+    """One command in the child's command thread."""
+    if method == "commit_gains":
+        name, gains, updates = args
+        ctrl = loop.controller
+        if ctrl.name != name or ctrl.gains.model_dump() != gains:
+            raise LoopCommandError("conflict", "the controller changed meanwhile")
+        return loop.commit_gains(ctrl, lambda: ctrl.__dict__.update(updates))
+    if method == "replace_backend":
+        result = loop.replace_backend(args[0])
+        return {**result, **_ready_info(loop)}
+    if method not in _CHILD_METHODS:
+        raise LoopCommandError("not_found", f"no command {method!r}")
+    return getattr(loop, method)(*args, **kwargs)
+
+
+def _death_reason(exitcode: int | None) -> str:
+    if exitcode is None:
+        return "the control loop process is not running"
+    if exitcode < 0:
+        try:
+            name = signal.Signals(-exitcode).name
+        except ValueError:
+            name = f"signal {-exitcode}"
+        return f"the control loop process died ({name})"
+    return f"the control loop process exited (code {exitcode})"
+
+
 class LoopProcess:
-    """A ControlLoop in a child process; same command API as ControlLoop.
+    """A ControlLoop in a child process; implements ``LoopHandle``.
 
     Parameters
     ----------
     backend_factory:
-        A picklable callable returning a configured-or-not ``HardwareBackend`` (built in the
-        child, e.g. ``functools.partial(hw.make_backend, "sim", clock="realtime")``).
+        A picklable callable returning a configured-or-not ``Backend`` (built in the child,
+        e.g. ``functools.partial(hw.make_backend, "sim", clock="realtime")``).
     start_timeout_s:
         How long to wait for the child to report ready.
     isolate_cpu:
-        Give the loop the last CPU to itself: the child pins itself there (and raises its
-        priority where allowed), and the calling thread — and every thread it starts later,
-        such as uvicorn's and viser's — is pinned to the other CPUs. Needs ≥ 2 CPUs.
+        Give the loop a CPU no other FlexLink loop holds (``realtime.claim_cpu``): the child
+        pins itself there (and raises its priority where allowed), and the calling thread —
+        and every thread it starts later, such as uvicorn's and viser's — is pinned to the
+        other CPUs. ``status().realtime`` says which CPU, or why none.
     **loop_kwargs:
         Passed to ``ControlLoop`` (rate_hz, spin_s, ring_seconds, limits, controller, ...).
     """
 
     def __init__(
         self,
-        backend_factory: Callable[[], Any],
+        backend_factory: Callable[[], Backend],
         *,
         start_timeout_s: float = 30.0,
         isolate_cpu: bool = False,
@@ -151,26 +193,26 @@ class LoopProcess:
         self._conn: Any = None
         self.ring: SampleRing | None = None
         self._stats: LoopStats | None = None
-        self._status_cache: tuple[int, dict[str, Any]] | None = None
-        self._rate_hz = float(loop_kwargs.get("rate_hz", 1000.0))
+        self._status_cache: tuple[int, LoopStatus] | None = None
+        self._last_status: LoopStatus | None = None
+        # The controller and reference specs last applied: a new child starts with them.
+        self._live: dict[str, Any] = {}
         self._dead_reason = ""
         self._request = 0
         # E-stop bypasses the pipe: the child's loop checks this flag at every cycle start.
         self._estop_flag = _CTX.Value("i", 0, lock=False)
-        self._cpu: int | None = None
-        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-        if isolate_cpu and len(cpus) >= 2:
-            self._cpu = cpus[-1]
+        self._claim = realtime.claim_cpu() if isolate_cpu else realtime.CpuClaim(None, "off")
+        self._undo_pin: Callable[[], None] = lambda: None
         self._spawn()
-        if self._cpu is not None:
-            os.sched_setaffinity(0, set(cpus) - {self._cpu})
+        if self._claim.cpu is not None:
+            self._undo_pin = realtime.keep_caller_off(self._claim.cpu)
 
     # --- child management ----------------------------------------------------------------
     def _spawn(self) -> None:
         parent, child = _CTX.Pipe()
         proc = _CTX.Process(
             target=_child_main,
-            args=(child, self._factory, self._kwargs, self._cpu, self._estop_flag),
+            args=(child, self._factory, self._kwargs, self._claim.cpu, self._estop_flag),
             name="flexlab-loop",
             daemon=True,
         )
@@ -185,36 +227,66 @@ class LoopProcess:
             raise RuntimeError(f"the control loop process failed to start: {info}")
         self._proc, self._conn = proc, parent
         old = self.ring
-        self.ring = SampleRing.attach(info["shm_name"], info["capacity"], self._width(info))
+        self.schema = SampleSchema(info["n_gauges"], info["n_modal"])
+        self.ring = SampleRing.attach(info["shm_name"], info["capacity"], self.schema.width)
         if old is not None:
             old.close()
-        self._status_cache = None
         old_stats, self._stats = self._stats, LoopStats.attach(info["stats_shm_name"])
         if old_stats is not None:
             old_stats.close()
-        self._rate_hz = float(info["rate_hz"])
-        self.layout = SampleLayout(info["n_gauges"], info["n_modal"])
-        params = FlexLinkParams.from_dict(info["params"]) if info["params"] else None
-        self.model = FlexLinkModel(params, info["n_modes"]) if params else FlexLinkModel()
+        self._status_cache = None
         self._dead_reason = ""
+        self._adopt(info)
 
-    @staticmethod
-    def _width(info: dict[str, Any]) -> int:
-        return SampleLayout(info["n_gauges"], info["n_modal"]).width
+    def _adopt(self, info: dict[str, Any]) -> None:
+        """Take the child's design model, rate and delay, and mirror its controller here."""
+        self.rate_hz = float(info["rate_hz"])
+        self.dt = 1.0 / self.rate_hz
+        self.delay_s = float(info["delay_s"])
+        self.model = FlexLinkModel(FlexLinkParams.from_dict(info["params"]), info["n_modes"])
+        spec = info["controller"]
+        self._mirror = self._design(spec["name"], spec["gains"])
+
+    def _design(self, name: str, gains: dict[str, Any]) -> Controller:
+        return build_controller(self.model, self.dt, name, gains, self.delay_s)
+
+    @property
+    def layout(self) -> SampleSchema:
+        """Old name of ``schema`` (kept until server/ and tests moved)."""
+        return self.schema
 
     @property
     def alive(self) -> bool:
         return self._proc is not None and self._proc.is_alive()
 
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None else None
+
+    def _note_death(self) -> str:
+        """Once, when the child is found dead: name the death and publish a FAULT row."""
+        if not self._dead_reason:
+            exitcode = self._proc.exitcode if self._proc is not None else None
+            self._dead_reason = _death_reason(exitcode)
+            ring = self.ring
+            latest = ring.latest() if ring is not None else None
+            if ring is not None and latest is not None:
+                # The writer is gone, so this process may write the ring's last word.
+                ix = self.schema.index
+                latest[ix["t"]] += self.dt
+                latest[ix["torque"]] = latest[ix["torque_requested"]] = 0.0
+                latest[ix["mode"]] = int(Mode.FAULT)
+                ring.append(latest)
+        return self._dead_reason
+
     def _call(self, method: str, *args: Any, timeout_s: float = 5.0, **kwargs: Any) -> Any:
         with self._lock:
             if not self.alive:
-                self._dead_reason = self._dead_reason or "the control loop process died"
-                raise LoopCommandError("conflict", self._dead_reason)
+                raise LoopCommandError("conflict", self._note_death())
             self._request += 1
             req = self._request
             try:
-                self._conn.send((req, method, args, kwargs))
+                self._conn.send_bytes(_dumps((req, method, args, kwargs), self.model))
                 while True:
                     if not self._conn.poll(timeout_s):
                         raise LoopCommandError(
@@ -223,9 +295,9 @@ class LoopProcess:
                     got, kind, payload = self._conn.recv()
                     if got == req:
                         break  # older replies (from calls that timed out) are dropped
-            except (EOFError, OSError, BrokenPipeError) as exc:
-                self._dead_reason = f"the control loop process died ({exc})"
-                raise LoopCommandError("conflict", self._dead_reason) from exc
+            except (EOFError, OSError) as exc:
+                self._proc.join(1.0)
+                raise LoopCommandError("conflict", self._note_death()) from exc
             finally:
                 if method not in _READ_ONLY:
                     # The command may be applied before the loop publishes the cycle's status
@@ -238,15 +310,35 @@ class LoopProcess:
             raise LoopCommandError(code, message, field)
         raise RuntimeError(payload)
 
-    # --- the ControlLoop API -------------------------------------------------------------
+    # --- the LoopHandle commands ---------------------------------------------------------
     def set_controller(self, name: str, gains: dict[str, Any] | None = None) -> dict[str, Any]:
-        return self._call("set_controller", name, gains)
+        ctrl = self._design(name, gains or {})  # the slow part, here and not in the child
+        result = self._call("install_controller", ctrl)
+        self._mirror = ctrl
+        self._live["controller"] = result
+        return result
 
     def set_gains(self, gains: dict[str, Any]) -> dict[str, Any]:
-        return self._call("set_gains", gains)
+        if not isinstance(gains, dict):
+            raise LoopCommandError("invalid", "gains must be an object", "gains")
+        live = self._mirror
+        shadow = self._design(live.name, live.gains.model_dump())
+        try:
+            commit = shadow.prepare_gains(**gains)
+        except Exception as exc:
+            raise _validation_error(exc, "gains") from exc
+        before = dict(vars(shadow))
+        commit()
+        updates = {k: v for k, v in vars(shadow).items() if before.get(k, _MISSING) is not v}
+        result = self._call("commit_gains", live.name, live.gains.model_dump(), updates)
+        self._mirror = shadow
+        self._live["controller"] = result
+        return result
 
     def set_reference(self, spec: dict[str, Any]) -> dict[str, Any]:
-        return self._call("set_reference", spec)
+        result = self._call("set_reference", spec)
+        self._live["reference"] = result
+        return result
 
     def run(self, duration_s: float | None = None) -> dict[str, Any]:
         return self._call("run", duration_s)
@@ -264,7 +356,7 @@ class LoopProcess:
         if not self.alive:
             return {"mode": "ESTOP", "loop": "not running"}
         self._estop_flag.value = 1
-        mode_col = self.layout.index["mode"]
+        mode_col = self.schema.index["mode"]
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             row = self.ring.latest() if self.ring is not None else None
@@ -275,53 +367,52 @@ class LoopProcess:
         return {"mode": "ESTOP", "killed": True}
 
     def reset(self) -> dict[str, Any]:
-        """FAULT/ESTOP → IDLE; starts a new loop process if the old one died."""
-        if not self.alive:
-            self._spawn()
-            return {"mode": "IDLE", "restarted": True}
-        return self._call("reset")
+        """FAULT/ESTOP → IDLE; a dead child is replaced by a new one that starts with the
+        controller, gains and reference that were live."""
+        if self.alive:
+            return self._call("reset")
+        self._kwargs.update(self._live)
+        self._spawn()
+        return {"mode": "IDLE", "restarted": True}
 
-    def replace_backend(self, backend_factory: Callable[[], Any]) -> dict[str, Any]:
-        result = self._call("replace_backend", backend_factory, timeout_s=30.0)
-        self._factory = backend_factory
-        if result.get("params"):
-            self.model = FlexLinkModel(
-                FlexLinkParams.from_dict(result["params"]), self.model.n_modes
+    def replace_backend(self, factory: Callable[[], Backend]) -> dict[str, Any]:
+        result = self._call("replace_backend", factory, timeout_s=30.0)
+        self._factory = factory
+        self._adopt(result)
+        return {"backend": result["backend"]}
+
+    def status(self) -> LoopStatus:
+        stats = self._stats
+        timing = stats.summary(self.rate_hz) if stats is not None else {}
+        if not self.alive:
+            reason = self._note_death()
+            last = self._last_status or LoopStatus(alive=False, mode="FAULT", reason=reason)
+            return dataclasses.replace(
+                last, alive=False, mode="FAULT", reason=reason, timing=timing, realtime_factor=0.0
             )
-        return result
-
-    def status(self) -> dict[str, Any]:
-        if not self.alive:
-            return {
-                "mode": "FAULT",
-                "reason": self._dead_reason or "the control loop process is not running",
-                "controller": {},
-                "reference": {},
-                "timing": {},
-                "transitions": [],
-                "run": {},
-                "backend": {},
-                "limits": {},
-            }
         # Asking the child costs its loop thread the GIL for a while; ask only when the status
         # version (commands applied + transitions, published every cycle) says it changed.
-        version = self._stats.version() if self._stats is not None else -1
+        version = stats.version() if stats is not None else -1
         cached = self._status_cache
         if cached is None or version < 0 or cached[0] != version:
             cached = (version, self._call("status", timing=False))
             self._status_cache = cached
-        status = dict(cached[1])
-        # Percentiles computed here, from the shared statistics, not in the loop's process.
-        status["timing"] = self._stats.summary(self._rate_hz) if self._stats else {}
         latest = self.ring.latest() if self.ring is not None else None
-        if latest is not None:
-            status["t"] = float(latest[self.layout.index["t"]])
+        status = dataclasses.replace(
+            cached[1],
+            timing=timing,  # percentiles computed here, from the shared statistics
+            realtime_factor=stats.realtime_factor(self.dt) if stats is not None else 0.0,
+            realtime=self._claim.to_dict(),
+            t=float(latest[self.schema.index["t"]]) if latest is not None else cached[1].t,
+        )
+        self._last_status = status
         return status
 
     def kill(self, reason: str) -> None:
         if self._proc is not None and self._proc.is_alive():
             self._proc.kill()
             self._proc.join(2.0)
+        self._note_death()
         self._dead_reason = reason
 
     def shutdown(self) -> None:
@@ -343,9 +434,14 @@ class LoopProcess:
         if self._stats is not None:
             self._stats.close()
             self._stats = None
+        self._claim.release()
+        self._undo_pin()
 
     def __enter__(self) -> LoopProcess:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.shutdown()
+
+
+_MISSING = object()

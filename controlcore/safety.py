@@ -10,7 +10,17 @@ Each cycle ``check`` turns the controller's wish into the allowed torque: zero u
 a non-finite or unusable measurement, a non-finite torque, or a hub-angle / tip-deflection
 limit crossed → FAULT with zero torque *in the same cycle*; otherwise saturation at the rig's
 torque limit. Loop overruns are counted; too many in a row, or too many within one second,
-→ FAULT. Every transition is recorded with its time and reason.
+→ FAULT, and so does any single stall longer than ``max_stall_s`` (a stopped process, a
+blocking read). Two watchdogs on the torque itself:
+
+- ``OscillationDetector``: a sustained limit cycle (torque saturated in much of a window while
+  reversing sign at tens of Hz) or chatter (torque above ``chatter_band_hz`` with more than
+  ``chatter_rms_nm`` rms while the reference is still) → FAULT naming the rms and the
+  dominant frequency, within one window (0.2 s by default) of it being established.
+- ``ThermalModel``: the motor's I²t winding heating, a first-order model driven by
+  (τ/τ_continuous)²; its load reaching 1 → FAULT.
+
+Every transition is recorded with its time and reason.
 """
 
 from __future__ import annotations
@@ -20,9 +30,18 @@ import enum
 import math
 from dataclasses import asdict, dataclass
 
-from .signals import Measurement
+import numpy as np
 
-__all__ = ["Mode", "SafetyLimits", "Supervisor", "Transition"]
+from .signals import Measurement, RefSample
+
+__all__ = [
+    "Mode",
+    "OscillationDetector",
+    "SafetyLimits",
+    "Supervisor",
+    "ThermalModel",
+    "Transition",
+]
 
 
 class Mode(enum.IntEnum):
@@ -42,19 +61,167 @@ class SafetyLimits:
     max_consecutive_overruns: int = 20  # overrun cycles in a row → FAULT
     max_overruns_per_second: int = 100  # overruns within 1 s → FAULT
     stale_periods: float = 2.0  # a reading older than this many periods → FAULT
+    max_stall_s: float = 5e-3  # [s] one cycle this late (real time) → FAULT; inf: off
+    oscillation_window_s: float = 0.2  # [s] window of the oscillation/chatter detector
+    oscillation_saturated_fraction: float = 0.3  # saturated share of the window → suspect
+    oscillation_min_hz: float = 15.0  # [Hz] ...and reversing at least this often → FAULT
+    chatter_band_hz: float = 30.0  # [Hz] high-pass corner of the chatter detector
+    chatter_rms_nm: float = 1.0  # [N m] band-limited rms, reference still → FAULT; inf: off
+    thermal_continuous_torque_nm: float = 3.0  # [N m] torque the motor holds indefinitely
+    thermal_time_constant_s: float = 20.0  # [s] winding heating time constant; inf: off
 
     def __post_init__(self) -> None:
-        for name in ("torque_limit_nm", "hub_angle_limit_rad", "tip_deflection_limit_m"):
+        for name in (
+            "torque_limit_nm",
+            "hub_angle_limit_rad",
+            "tip_deflection_limit_m",
+            "oscillation_window_s",
+            "oscillation_min_hz",
+            "chatter_band_hz",
+            "thermal_continuous_torque_nm",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {v}")
+        for name in ("max_stall_s", "chatter_rms_nm", "thermal_time_constant_s"):
+            v = getattr(self, name)
+            if math.isnan(v) or v <= 0:
+                raise ValueError(f"{name} must be > 0 (inf switches it off), got {v}")
+        if not 0 < self.oscillation_saturated_fraction <= 1:
+            raise ValueError("oscillation_saturated_fraction must be in (0, 1]")
         if self.max_consecutive_overruns < 1 or self.max_overruns_per_second < 1:
             raise ValueError("overrun thresholds must be >= 1")
         if not self.stale_periods >= 1:
             raise ValueError("stale_periods must be >= 1")
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        # JSON has no inf: a switched-off limit reads as null.
+        return {k: (None if v == math.inf else v) for k, v in asdict(self).items()}
+
+
+class OscillationDetector:
+    """Sustained oscillation and chatter in the torque, over a sliding window. Real-time safe.
+
+    Fed every RUNNING cycle with the torque the controller asked for and the one applied.
+    Two findings, each returned as a reason string (else ""):
+
+    - limit cycle: the request is saturated in more than ``oscillation_saturated_fraction``
+      of the window and the applied torque reversed sign at least 2·f_min·window times
+      (a healthy large step saturates with one sign, then reverses once or twice);
+    - chatter: the applied torque through a 2nd-order Butterworth high-pass at
+      ``chatter_band_hz`` has an rms above ``chatter_rms_nm`` over the window, while the
+      reference has not moved for the whole window.
+
+    The dominant frequency in the reason comes from an FFT of the window, computed only when
+    tripping.
+    """
+
+    def __init__(self, limits: SafetyLimits, dt: float) -> None:
+        self.dt = float(dt)
+        self.n = max(16, int(round(limits.oscillation_window_s / self.dt)))
+        self.cap = limits.torque_limit_nm
+        self.sat_limit = limits.oscillation_saturated_fraction * self.n
+        self.min_reversals = 2.0 * limits.oscillation_min_hz * self.n * self.dt
+        self.chatter_sq_limit = limits.chatter_rms_nm**2 * self.n
+        self.band_hz = limits.chatter_band_hz
+        # Butterworth high-pass by the bilinear transform, pre-warped to the corner.
+        nyquist = 0.5 / self.dt
+        wc = math.tan(math.pi * min(self.band_hz, 0.45 * 2 * nyquist) * self.dt)
+        k = 1.0 / (1.0 + math.sqrt(2.0) * wc + wc * wc)
+        self._b = (k, -2.0 * k, k)
+        self._a = (2.0 * (wc * wc - 1.0) * k, (1.0 - math.sqrt(2.0) * wc + wc * wc) * k)
+        self.reset()
+
+    def reset(self) -> None:
+        n = self.n
+        self._raw = [0.0] * n  # applied torque [N m]
+        self._hp_sq = [0.0] * n  # squared high-passed torque [N² m²]
+        self._sat = [0] * n
+        self._rev = [0] * n
+        self._k = 0  # samples seen since reset
+        self._sum_sq = 0.0
+        self._n_sat = 0
+        self._n_rev = 0
+        self._x1 = self._x2 = self._y1 = self._y2 = 0.0
+        self._sign = 0
+        self._still = 0  # cycles the reference has not moved
+        self._last_ref = math.nan
+
+    def update(self, wanted: float, applied: float, ref: RefSample) -> str:
+        """One cycle; returns a reason to fault, else ""."""
+        i = self._k % self.n
+        b0, b1, b2 = self._b
+        a1, a2 = self._a
+        y = b0 * applied + b1 * self._x1 + b2 * self._x2 - a1 * self._y1 - a2 * self._y2
+        self._x2, self._x1, self._y2, self._y1 = self._x1, applied, self._y1, y
+        sq = y * y
+        self._sum_sq += sq - self._hp_sq[i]
+        self._hp_sq[i] = sq
+        sat = 1 if abs(wanted) >= self.cap else 0
+        self._n_sat += sat - self._sat[i]
+        self._sat[i] = sat
+        # Reversal: the sign flips across a dead band of 5 % of the limit (noise near 0).
+        band = 0.05 * self.cap
+        sign = 1 if applied > band else (-1 if applied < -band else self._sign)
+        rev = 1 if (sign != self._sign and self._sign != 0) else 0
+        self._sign = sign
+        self._n_rev += rev - self._rev[i]
+        self._rev[i] = rev
+        self._raw[i] = applied
+        self._still = self._still + 1 if (ref.value == self._last_ref and ref.rate == 0) else 0
+        self._last_ref = ref.value
+        self._k += 1
+        if i == self.n - 1:
+            self._sum_sq = math.fsum(self._hp_sq)  # no drift in the running sum
+        if self._k < self.n:
+            return ""
+        if self._n_sat > self.sat_limit and self._n_rev >= self.min_reversals:
+            rms, hz = self._rms_and_frequency()
+            share = 100.0 * self._n_sat / self.n
+            return (
+                f"sustained oscillation: torque {rms:.2f} N·m rms at {hz:.0f} Hz, saturated "
+                f"{share:.0f} % of the last {self.n * self.dt * 1e3:.0f} ms"
+            )
+        if self._still >= self.n and self._sum_sq > self.chatter_sq_limit:
+            _, hz = self._rms_and_frequency()
+            band_rms = math.sqrt(self._sum_sq / self.n)
+            return (
+                f"torque chatter: {band_rms:.2f} N·m rms above {self.band_hz:.0f} Hz at "
+                f"{hz:.0f} Hz while the reference is still"
+            )
+        return ""
+
+    def _rms_and_frequency(self) -> tuple[float, float]:
+        """Applied-torque rms [N m] and the dominant frequency [Hz] of the window."""
+        i = self._k % self.n
+        x = np.array(self._raw[i:] + self._raw[:i])
+        rms = float(np.sqrt(np.mean(x * x)))
+        spec = np.abs(np.fft.rfft((x - x.mean()) * np.hanning(x.size)))
+        spec[0] = 0.0
+        k = int(np.argmax(spec))
+        if 0 < k < spec.size - 1:  # parabolic interpolation between bins
+            a, b, c = spec[k - 1], spec[k], spec[k + 1]
+            den = a - 2 * b + c
+            k += 0.5 * (a - c) / den if den != 0 else 0.0
+        return rms, k / (x.size * self.dt)
+
+
+class ThermalModel:
+    """I²t heating of the motor winding: load' = ((τ/τ_c)² − load)/T, exact per period.
+
+    load 1.0 is the steady state of the continuous torque τ_c (the trip level); from cold, the
+    peak torque τ_p trips after T·ln(1/(1 − (τ_c/τ_p)²)) (2.9 s for 5 N·m, τ_c 2.5 N·m,
+    T 10 s). The winding cools while idle: a reset does not make a hot motor cold.
+    """
+
+    def __init__(self, limits: SafetyLimits, dt: float) -> None:
+        self.inv_tc2 = 1.0 / limits.thermal_continuous_torque_nm**2
+        self.alpha = -math.expm1(-dt / limits.thermal_time_constant_s)
+        self.load = 0.0
+
+    def update(self, torque: float) -> float:
+        self.load += self.alpha * (torque * torque * self.inv_tc2 - self.load)
+        return self.load
 
 
 @dataclass(frozen=True)
@@ -76,8 +243,12 @@ class Transition:
 class Supervisor:
     """Mode state machine + per-cycle torque check. Used only from the loop's thread."""
 
-    def __init__(self, limits: SafetyLimits | None = None, history: int = 500) -> None:
+    def __init__(
+        self, limits: SafetyLimits | None = None, history: int = 500, dt: float = 1e-3
+    ) -> None:
         self.limits = limits or SafetyLimits()
+        self.oscillation = OscillationDetector(self.limits, dt)
+        self.thermal = ThermalModel(self.limits, dt)
         self.mode = Mode.IDLE
         self.reason = "ready"
         self.transitions: collections.deque[Transition] = collections.deque(maxlen=history)
@@ -101,6 +272,7 @@ class Supervisor:
             raise RuntimeError(f"cannot run in {self.mode.name} ({self.reason}); reset first")
         self._consecutive_overruns = 0
         self._overrun_times.clear()
+        self.oscillation.reset()
         self._go(t, Mode.RUNNING, "run")
 
     def stop(self, t: float, reason: str = "stop") -> None:
@@ -143,6 +315,27 @@ class Supervisor:
         cap = lim.torque_limit_nm
         return cap if torque > cap else (-cap if torque < -cap else torque)
 
+    def check_stall(self, t: float, late_s: float) -> None:
+        """A cycle ``late_s`` [s] past its deadline (wall clock) while RUNNING → FAULT."""
+        if self.mode is Mode.RUNNING and late_s > self.limits.max_stall_s:
+            self.fault(t, f"loop stalled {late_s * 1e3:.0f} ms")
+
+    def observe(self, t: float, wanted: float, applied: float, ref: RefSample) -> None:
+        """Real-time path, after ``check``: the torque watchdogs (oscillation, I²t)."""
+        load = self.thermal.update(applied)
+        if self.mode is not Mode.RUNNING:
+            return
+        reason = self.oscillation.update(wanted, applied, ref)
+        if reason:
+            self.fault(t, reason)
+        elif load >= 1.0:
+            self.fault(
+                t,
+                f"motor I²t thermal limit: load {load:.2f} (rms torque over "
+                f"{self.limits.thermal_time_constant_s:g} s above "
+                f"{self.limits.thermal_continuous_torque_nm:g} N·m)",
+            )
+
     def record_cycle(self, t: float, overran: bool) -> None:
         """Count overruns; past a threshold while RUNNING → FAULT."""
         if not overran:
@@ -160,10 +353,3 @@ class Supervisor:
                 self.fault(t, f"{self._consecutive_overruns} consecutive loop overruns")
             elif len(times) >= lim.max_overruns_per_second:
                 self.fault(t, f"{len(times)} loop overruns within 1 s")
-
-    def status(self) -> dict:
-        return {
-            "mode": self.mode.name,
-            "reason": self.reason,
-            "transitions": [tr.to_dict() for tr in self.transitions],
-        }

@@ -10,14 +10,20 @@ import time
 import numpy as np
 import pytest
 
+from controlcore.backend import BackendState, DeviceLostError
 from controlcore.loop import ControlLoop, LoopCommandError
 from controlcore.loop_process import LoopProcess
 from controlcore.safety import Mode, SafetyLimits
 from controlcore.signals import Reading
-from hw.base import DeviceLostError
-from hw.sim import SimRig
+from controlcore.simrig import SimRig
 
 STRAIN_FB = {"kp": 3.0, "kv": 1.2, "g": 1.0}
+# Timing faults off: these tests are about commands and the process boundary, and this shared
+# machine (load ~10 on 2 cores) misses real-time deadlines by tens of ms; the stall tests
+# below set their own limit.
+LENIENT = SafetyLimits(
+    max_consecutive_overruns=10**6, max_overruns_per_second=10**6, max_stall_s=math.inf
+)
 
 
 def _virtual_loop(**rig_kw) -> ControlLoop:
@@ -26,7 +32,7 @@ def _virtual_loop(**rig_kw) -> ControlLoop:
 
 def _columns(loop: ControlLoop, since: int = 0) -> dict[str, np.ndarray]:
     rows, _ = loop.ring.read_since(since)
-    return {name: rows[:, k] for k, name in enumerate(loop.layout.names)}
+    return {name: rows[:, k] for k, name in enumerate(loop.schema.names)}
 
 
 class FaultyRig(SimRig):
@@ -64,7 +70,7 @@ def test_strain_feedback_holds_a_step_in_virtual_time() -> None:
     loop.run(duration_s=2.0)
     loop.run_for(2.5)
     c = _columns(loop)
-    assert loop.mode is Mode.IDLE and loop.status()["reason"] == "run complete"
+    assert loop.mode is Mode.IDLE and loop.status().reason == "run complete"
     running = c["mode"] == Mode.RUNNING
     assert running.sum() == 2000  # exactly duration × rate cycles
     last = np.nonzero(running)[0][-1]
@@ -94,7 +100,7 @@ def test_commands_are_validated_and_name_the_field() -> None:
         loop.set_reference({"kind": "sine", "amplitude": 0.2, "frequency_hz": 900.0})
     assert e.value.code == "invalid"
     # Nothing above changed the loop.
-    assert loop.status()["controller"]["name"] == "joint_pd"
+    assert loop.status().controller["name"] == "joint_pd"
 
 
 def test_nan_sensor_gives_zero_torque_in_the_same_cycle() -> None:
@@ -109,7 +115,7 @@ def test_nan_sensor_gives_zero_torque_in_the_same_cycle() -> None:
     assert c["mode"][k - 1] == Mode.RUNNING and c["torque"][k - 1] != 0.0
     assert c["mode"][k] == Mode.FAULT and c["torque"][k] == 0.0
     assert len(rig.writes) == k  # no torque was written in the faulty cycle or after
-    assert "unusable measurement" in loop.status()["reason"]
+    assert "unusable measurement" in loop.status().reason
 
 
 def test_a_vanished_device_faults_and_recovers_after_reset() -> None:
@@ -119,14 +125,14 @@ def test_a_vanished_device_faults_and_recovers_after_reset() -> None:
     loop.run()
     loop.run_for(0.3)  # the loop keeps cycling through the failure
     st = loop.status()
-    assert st["mode"] == "FAULT" and "device unplugged" in st["reason"]
-    assert st["timing"]["cycles"] == 300
+    assert st.mode == "FAULT" and "device unplugged" in st.reason
+    assert st.timing["cycles"] == 300
     rig.fault_at = 10**9  # plugged back in
     loop.reset()
-    assert loop.mode is Mode.IDLE and rig.state.value == "inactive"
+    assert loop.mode is Mode.IDLE and rig.state is BackendState.INACTIVE
     loop.run(duration_s=0.1)
     loop.run_for(0.2)
-    assert loop.status()["reason"] == "run complete"
+    assert loop.status().reason == "run complete"
 
 
 def test_frozen_readings_are_stale_and_fault() -> None:
@@ -135,8 +141,8 @@ def test_frozen_readings_are_stale_and_fault() -> None:
     loop.run()
     loop.run_for(0.1)
     st = loop.status()
-    assert st["mode"] == "FAULT"
-    fault_t = [tr["t"] for tr in st["transitions"] if tr["to"] == "FAULT"][0]
+    assert st.mode == "FAULT"
+    fault_t = [tr["t"] for tr in st.transitions if tr["to"] == "FAULT"][0]
     # Stale after more than `stale_periods` (2) repeats of the same timestamp.
     assert fault_t == pytest.approx(0.052, abs=1.5e-3)
 
@@ -158,11 +164,11 @@ def test_live_gain_change_and_bumpless_controller_switch() -> None:
     typical = np.abs(np.diff(tau[before - 200 : before])).max()
     # The switch costs no more than the ordinary cycle-to-cycle change (with 20 % margin).
     assert jump <= 1.2 * typical + 1e-6
-    assert loop.status()["controller"]["name"] == "strain_feedback"
+    assert loop.status().controller["name"] == "strain_feedback"
 
 
 def test_estop_latches_in_real_time_from_another_thread() -> None:
-    loop = ControlLoop(SimRig(clock="realtime"), rate_hz=1000.0)
+    loop = ControlLoop(SimRig(clock="realtime"), rate_hz=1000.0, limits=LENIENT)
     loop.start()
     try:
         loop.set_controller("strain_feedback", STRAIN_FB)
@@ -172,7 +178,7 @@ def test_estop_latches_in_real_time_from_another_thread() -> None:
         seq = 0
         while not seen_running.is_set():
             rows, seq = loop.ring.read_since(seq)
-            if rows.size and (rows[:, loop.layout.index["torque"]] != 0).any():
+            if rows.size and (rows[:, loop.schema.index["torque"]] != 0).any():
                 seen_running.set()
         threading.Thread(target=loop.estop).start()
         while loop.mode is not Mode.ESTOP:
@@ -185,19 +191,16 @@ def test_estop_latches_in_real_time_from_another_thread() -> None:
             pass
         c = _columns(loop, mark)
         assert np.all(c["torque"] == 0.0) and np.all(c["mode"] == Mode.ESTOP)
-        timing = loop.status()["timing"]
+        timing = loop.status().timing
         assert timing["cycles"] > 0 and timing["period_error_p99_s"] >= 0.0
     finally:
         loop.shutdown()
-    assert loop.backend.state.value == "unconfigured"
+    assert loop.backend.state is BackendState.UNCONFIGURED
 
 
 def test_loop_in_its_own_process_streams_through_shared_memory() -> None:
     factory = functools.partial(SimRig, clock="realtime")
-    # Overrun faults off: this test is about the process boundary, not timing (a loaded CI
-    # machine overruns a sleep-paced loop; bench/bench_loop.py measures timing instead).
-    lenient = SafetyLimits(max_consecutive_overruns=10**6, max_overruns_per_second=10**6)
-    proc = LoopProcess(factory, rate_hz=1000.0, spin_s=0.0, limits=lenient)
+    proc = LoopProcess(factory, rate_hz=1000.0, spin_s=0.0, limits=LENIENT)
     try:
         # A gentle law: this test is about the process boundary, and on a loaded machine a
         # starved real-time sim behaves like a slower sampled loop.
@@ -208,22 +211,22 @@ def test_loop_in_its_own_process_streams_through_shared_memory() -> None:
         assert e.value.code == "not_found"
         proc.run(duration_s=1.0)
         seq, angles = 0, []
-        while proc.status()["mode"] == "RUNNING" or not angles:
+        while proc.status().mode == "RUNNING" or not angles:
             rows, seq = proc.ring.read_since(seq)
             if rows.size:
-                angles.extend(rows[:, proc.layout.index["hub_angle"]].tolist())
+                angles.extend(rows[:, proc.schema.index["hub_angle"]].tolist())
         # The beam moved towards 0.5 rad (a loaded machine may starve the real-time sim, so
         # only ask for clear motion), and every cycle's sample arrived: none lost, none doubled.
         assert max(angles) > 0.1
         assert len(angles) == seq
-        assert proc.status()["reason"] == "run complete"
+        assert proc.status().reason == "run complete"
         # A crashed loop process reads as FAULT; reset starts a new one.
         proc.kill("test: killed")
-        assert proc.status()["mode"] == "FAULT"
+        assert proc.status().mode == "FAULT"
         with pytest.raises(LoopCommandError):
             proc.run()
         assert proc.reset()["restarted"] is True
-        assert proc.status()["mode"] == "IDLE"
+        assert proc.status().mode == "IDLE"
     finally:
         proc.shutdown()
 
@@ -264,13 +267,11 @@ def _slow_rig(delay_s: float) -> SimRig:
 
 
 def test_estop_does_not_wait_behind_a_slow_command() -> None:
-    lenient = SafetyLimits(max_consecutive_overruns=10**6, max_overruns_per_second=10**6)
     proc = LoopProcess(
-        functools.partial(SimRig, clock="realtime"), rate_hz=1000.0, spin_s=0.0, limits=lenient
+        functools.partial(SimRig, clock="realtime"), rate_hz=1000.0, spin_s=0.0, limits=LENIENT
     )
     try:
         proc.set_controller("joint_pd", {"kp": 1.0, "kd": 0.6})
-        proc.run()
         busy = threading.Event()
         done = threading.Event()
 
@@ -278,9 +279,8 @@ def test_estop_does_not_wait_behind_a_slow_command() -> None:
             busy.set()
             try:
                 proc.replace_backend(functools.partial(_slow_rig, 3.0))
-            except LoopCommandError:
-                pass  # refused while RUNNING/ESTOP, after the slow factory returned
-            done.set()
+            finally:
+                done.set()
 
         threading.Thread(target=slow_command, daemon=True).start()
         busy.wait(5)
@@ -289,7 +289,7 @@ def test_estop_does_not_wait_behind_a_slow_command() -> None:
         assert not done.is_set()  # ...while the slow command was still in progress
         assert proc.alive
         done.wait(30)
-        assert proc.status()["mode"] == "ESTOP"
+        assert proc.status().mode == "ESTOP"
     finally:
         proc.shutdown()
 
@@ -297,26 +297,25 @@ def test_estop_does_not_wait_behind_a_slow_command() -> None:
 def test_process_status_is_current_after_every_command_and_timing_is_shared() -> None:
     """status() asks the child only when the published status version moved, but a command's
     effect is visible in the very next status(); timing comes from shared memory."""
-    lenient = SafetyLimits(max_consecutive_overruns=10**6, max_overruns_per_second=10**6)
     proc = LoopProcess(
-        functools.partial(SimRig, clock="realtime"), rate_hz=1000.0, spin_s=0.0, limits=lenient
+        functools.partial(SimRig, clock="realtime"), rate_hz=1000.0, spin_s=0.0, limits=LENIENT
     )
     try:
         for kp in (1.0, 1.5, 2.0, 2.5):
             proc.set_controller("joint_pd", {"kp": kp, "kd": 0.6})
-            assert proc.status()["controller"]["gains"]["kp"] == kp
+            assert proc.status().controller["gains"]["kp"] == kp
             proc.set_gains({"kp": kp + 0.1})
-            assert proc.status()["controller"]["gains"]["kp"] == kp + 0.1
+            assert proc.status().controller["gains"]["kp"] == kp + 0.1
         proc.run()
-        assert proc.status()["mode"] == "RUNNING"
+        assert proc.status().mode == "RUNNING"
         proc.stop()
         st = proc.status()
-        assert st["mode"] == "IDLE" and st["transitions"][-1]["to"] == "IDLE"
+        assert st.mode == "IDLE" and st.transitions[-1]["to"] == "IDLE"
         # Timing: computed in this process from the child's shared statistics, and current.
-        cycles = st["timing"]["cycles"]
+        cycles = st.timing["cycles"]
         deadline = time.monotonic() + 10.0
-        while proc.status()["timing"]["cycles"] <= cycles + 10:
+        while proc.status().timing["cycles"] <= cycles + 10:
             assert time.monotonic() < deadline, "the loop's cycle count did not move"
-        assert proc.status()["timing"]["exec_time_p99_s"] > 0.0
+        assert proc.status().timing["exec_time_p99_s"] > 0.0
     finally:
         proc.shutdown()
