@@ -114,12 +114,14 @@ def closed_loop(
     dt: float,
     delay_s: float,
     gain: float = 1.0,
+    held: tuple[FloatArray, list[FloatArray]] | None = None,
 ) -> ClosedLoop:
     """Assemble the sampled loop of ``plant`` with delay ``delay_s`` [s] and a controller form.
 
     ``gain`` scales the commanded torque (for the gain margin). State (s, u[k−1..k−N], z).
+    ``held``: the plant's ``held_input_matrices`` for this delay, if already computed.
     """
-    Phi, G = held_input_matrices(plant.A, plant.B, dt, delay_s)
+    Phi, G = held if held is not None else held_input_matrices(plant.A, plant.B, dt, delay_s)
     nt, N = plant.n_states, len(G) - 1
     Cy = np.vstack([plant.output_matrix("hub_angle"), plant.output_matrix("strain")])
     ny = Cy.shape[0]
@@ -159,8 +161,8 @@ def spectral_radius(A: FloatArray) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(A)))) if A.size else 0.0
 
 
-def _rho(plant, form, dt, delay_s, gain=1.0) -> float:
-    return spectral_radius(closed_loop(plant, form, dt, delay_s, gain).A)
+def _rho(plant, form, dt, delay_s, gain=1.0, held=None) -> float:
+    return spectral_radius(closed_loop(plant, form, dt, delay_s, gain, held).A)
 
 
 def _edge(stable_at, lo: float, hi: float, iters: int = 16) -> float:
@@ -230,7 +232,8 @@ def margins(
     if not (math.isfinite(delay_s) and 0 <= delay_s <= MAX_DELAY_S):
         raise ValueError(f"delay_s must be in [0, {MAX_DELAY_S}] s, got {delay_s}")
     form = controller.linear_form(estimator)
-    loop = closed_loop(model, form, dt, delay_s)
+    held = held_input_matrices(model.A, model.B, dt, delay_s)
+    loop = closed_loop(model, form, dt, delay_s, held=held)
     lam = loop.eigenvalues()
     rho = float(np.max(np.abs(lam)))
     stable = rho < 1.0
@@ -239,10 +242,10 @@ def margins(
         return _rho(model, form, dt, d) < 1.0
 
     def gain_ok(k: float) -> bool:
-        return _rho(model, form, dt, delay_s, k) < 1.0
+        return _rho(model, form, dt, delay_s, k, held) < 1.0
 
     if stable:
-        step = dt / 2
+        step = dt
         up = np.arange(delay_s + step, MAX_DELAY_S + 1e-12, step)
         d_max = _scan(delay_ok, delay_s, up)
         down = np.arange(delay_s - step, -1e-12, -step)
