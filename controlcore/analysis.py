@@ -10,6 +10,8 @@ Pure functions on sampled arrays (time [s] and signals in SI), returning named r
   (:class:`TrackingMetrics`).
 - :func:`amplitude_spectrum` and :func:`find_peaks`: single-sided amplitude spectrum with a
   Hann window and refined peak frequencies (the paper's Fig. 8).
+- :func:`margins` (re-exported from :mod:`controlcore.margins`): the sampled loop's spectral
+  radius, delay and gain margins; :func:`closed_loop_mode` its first flexible mode.
 - :func:`run_metrics`: the metrics of a whole run (a ``controlcore.experiment.RunResult``,
   simulated or recorded), the one function every entry point uses.
 """
@@ -23,7 +25,12 @@ from typing import Any, Literal, Protocol
 import numpy as np
 import numpy.typing as npt
 
+from .margins import Margins, closed_loop_mode, margins
+
 __all__ = [
+    "Margins",
+    "margins",
+    "closed_loop_mode",
     "StepMetrics",
     "step_metrics",
     "TrackingMetrics",

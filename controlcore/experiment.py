@@ -319,7 +319,8 @@ def _run_fast(s: ExperimentSpec) -> RunResult:
     rig.configure()
     model = design_model(rig)
     ctrl = s.controller.build(model, dt, delay_s=0.0)
-    ref = s.reference.build(model, loop_rate_hz=s.rate_hz)
+    # As the loop builds it: a shaper from this controller's closed loop on the design model.
+    ref = s.reference.build(model, loop_rate_hz=s.rate_hz, controller=ctrl)
     res = simulate(
         rig.model, ctrl, ref, s.duration_s, dt,
         gauge_noise_v=cfg.gauge_noise_v, adc=cfg.gauge_noise_v > 0, seed=cfg.seed,

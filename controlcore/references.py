@@ -39,6 +39,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, model_validator
 
+from .controllers.base import Controller
 from .model import FlexLinkModel
 from .shaping import Shaper, ShaperKind, shaper_from_model
 from .signals import RefSample
@@ -538,22 +539,33 @@ class _SpecBase(BaseModel):
     )
 
     def build(
-        self, model: FlexLinkModel | None = None, *, loop_rate_hz: float = DEFAULT_LOOP_RATE_HZ
+        self,
+        model: FlexLinkModel | None = None,
+        *,
+        loop_rate_hz: float = DEFAULT_LOOP_RATE_HZ,
+        controller: Controller | None = None,
+        delay_s: float = 0.0,
     ) -> Reference:
         """The reference this spec describes, through its shaper when it names one.
 
-        ``model`` is only needed for a shaper without an explicit frequency and damping
-        (default: the paper rig, 3 modes). Raises ``ValueError`` for values the reference
-        classes refuse (e.g. a frequency above half ``loop_rate_hz``).
+        ``model`` and ``controller`` are only needed for a shaper without an explicit
+        frequency and damping: with the controller that will run the move (and the rig's
+        ``delay_s`` [s]) the shaper is designed on that closed loop's first flexible mode,
+        with ``model`` as the plant (give the rig's, e.g. 5 modes); without one on the
+        model's hub-free mode (default model: the paper rig, 3 modes). Raises ``ValueError``
+        for values the reference classes refuse (e.g. a frequency above half
+        ``loop_rate_hz``).
         """
         ref = self._make({"offset": self.offset, "start": self.start}, loop_rate_hz)
         if self.shaper == "none":
             return ref
         hz = self.shaper_frequency_hz
         omega = None if hz is None else 2.0 * math.pi * hz
-        return Shaped(
-            ref, shaper_from_model(model, self.shaper, omega=omega, zeta=self.shaper_damping)
-        )
+        shaper = shaper_from_model(
+            model, self.shaper, omega=omega, zeta=self.shaper_damping,
+            controller=controller, rate_hz=loop_rate_hz, delay_s=delay_s,
+        )  # fmt: skip
+        return Shaped(ref, shaper)
 
     def _make(self, common: dict[str, float], loop_rate_hz: float) -> Reference:
         raise NotImplementedError

@@ -9,7 +9,11 @@ With K = exp(−ζπ/√(1−ζ²)) and the damped half period T/2 = π/(ω√(1
 - ZVD: A = (1, 2K, K²)/(1+K)²,       t = (0, T/2, T)       — zero slope in ω too, so it stays
   good within about ±20 % of frequency error, at the price of one more half period of delay.
 
-:func:`shaper_from_model` designs from the model's first flexible mode: by default with the
+:func:`shaper_from_model` designs, given the controller that will run the move, on the first
+flexible mode of that closed loop (``controlcore.margins.closed_loop_mode``: the sampled loop
+with the estimator and the rig's delay, the mode the beam really rings at; e.g. 99.7 rad/s,
+ζ 0.17 under the default strain feedback, where the hub-free mode is 58.8 rad/s, ζ 0.014).
+Without a controller it designs from the model's first flexible mode: by default with the
 hub free (the first system mode, ≈ 9.4 Hz on the paper rig: ``model.system_omegas[0]`` with the
 damping of the matching eigenvalue of A), or with the hub on a position loop of given stiffness
 and damping (:func:`first_system_mode`), or at an explicit ``omega``/``zeta``. Measured on the
@@ -28,6 +32,8 @@ from typing import Literal, get_args
 import numpy as np
 import numpy.typing as npt
 
+from .controllers.base import Controller
+from .margins import closed_loop_mode
 from .model import FlexLinkModel
 
 __all__ = [
@@ -164,17 +170,28 @@ def shaper_from_model(
     zeta: float | None = None,
     hub_stiffness: float = 0.0,
     hub_damping: float = 0.0,
+    controller: Controller | None = None,
+    rate_hz: float = 1000.0,
+    delay_s: float = 0.0,
 ) -> Shaper:
-    """A shaper for the model's first flexible mode (see :func:`first_system_mode`).
+    """A shaper for the first flexible mode of the loop that will run the move.
 
-    ``omega`` [rad/s] and ``zeta`` override the model's values; ``hub_stiffness`` and
-    ``hub_damping`` describe a hub position loop (default: hub free, the system mode).
-    ``model`` defaults to the paper rig with 3 modes.
+    ``omega`` [rad/s] and ``zeta`` override the design values. With ``controller`` (built for
+    ``rate_hz`` [Hz], on a rig with transport delay ``delay_s`` [s]) the mode is the active
+    closed loop's (:func:`controlcore.margins.closed_loop_mode`, with ``model`` as the plant:
+    give the rig's truth model); without one it is the model's (see
+    :func:`first_system_mode`; ``hub_stiffness``/``hub_damping`` describe a hub position loop,
+    default hub free). ``model`` defaults to the paper rig with 3 modes.
     """
     if omega is None or zeta is None:
         if model is None:
             model = FlexLinkModel()
-        w0, z0 = first_system_mode(model, hub_stiffness=hub_stiffness, hub_damping=hub_damping)
+        mode = None
+        if controller is not None:
+            mode = closed_loop_mode(model, controller, rate_hz, delay_s)
+        if mode is None:
+            mode = first_system_mode(model, hub_stiffness=hub_stiffness, hub_damping=hub_damping)
+        w0, z0 = mode
         omega = w0 if omega is None else omega
-        zeta = z0 if zeta is None else zeta
+        zeta = min(max(z0, 0.0), 0.99) if zeta is None else zeta
     return design_shaper(kind, omega, zeta)

@@ -76,3 +76,27 @@ def test_shaping_removes_most_of_the_residual_vibration_of_a_move(
     plain, with_shaper = residual(base), residual(shaped)
     assert plain > 5e-3  # the unshaped move really rings (≈ 18 mm rms): the test can fail
     assert with_shaper <= 0.2 * plain
+
+
+def test_shaper_designed_on_the_active_closed_loop() -> None:
+    """Issue 12 item 7: under the default strain feedback the first flexible mode is the
+    closed loop's (≈ 99.7 rad/s, ζ ≈ 0.17, from controlcore.margins), not the hub-free one
+    (58.8 rad/s, ζ 0.014). Designed there, ZV and ZVD leave at most 20 % / 10 % of that
+    mode's vibration (here ~0); the old hub-free design leaves 39-62 % of it."""
+    from controlcore.controllers.choice import ControllerChoice
+    from controlcore.margins import closed_loop_mode
+    from controlcore.references import StepSpec
+
+    design, truth = FlexLinkModel(n_modes=3), FlexLinkModel(n_modes=5)
+    ctrl = ControllerChoice(name="strain_feedback").build(design, 1e-3)
+    w, z = closed_loop_mode(truth, ctrl, 1000.0, 0.0)
+    assert 80.0 < w < 120.0 and 0.1 < z < 0.25
+    for kind, bound in (("zv", 0.2), ("zvd", 0.1)):
+        closed = shaper_from_model(truth, kind, controller=ctrl)
+        assert closed.omega == pytest.approx(w) and closed.zeta == pytest.approx(z)
+        left = closed.residual_vibration(w, z)
+        assert left <= bound and left < 1e-9  # exact at the design point
+        hub_free = shaper_from_model(truth, kind)
+        assert hub_free.residual_vibration(w, z) > 0.35  # measured 0.62 (ZV), 0.39 (ZVD)
+    ref = StepSpec(amplitude=1.0, shaper="zv").build(truth, controller=ctrl)
+    assert ref.shaper.omega == pytest.approx(w)
