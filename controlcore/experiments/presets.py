@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from ..analysis import amplitude_spectrum, find_peaks, step_metrics, tracking_metrics
+from ..controllers import preset_gains
 from ..experiment import ExperimentSpec, RunResult, run_experiment
 from ..model import FlexLinkModel
 from ..params import FlexLinkParams
@@ -145,11 +146,25 @@ class PresetOutput:
     extras: dict[str, Any] = field(default_factory=dict)
 
 
-def _run(name: str, duration: float) -> tuple[RunResult, dict[str, Any]]:
-    spec = SPECS[name].model_copy(update={"duration_s": duration})
+def _rig_summary(spec: ExperimentSpec) -> dict[str, Any]:
+    """Which rig produced a figure: transport delay, encoder, gauge noise."""
+    return {
+        "delay_s": spec.rig.actuator.delay_s,
+        "encoder_counts_per_rev": spec.rig.params["encoder_counts_per_rev"],
+        "gauge_noise_v": spec.rig.gauge_noise_v,
+    }
+
+
+def _run_spec(spec: ExperimentSpec, name: str) -> RunResult:
     res = run_experiment(spec)
     if res.meta["mode"] != "IDLE":
         raise RuntimeError(f"preset run {name!r} ended in {res.meta['mode']}: {res.meta['reason']}")
+    return res
+
+
+def _run(name: str, duration: float) -> tuple[RunResult, dict[str, Any]]:
+    spec = SPECS[name].model_copy(update={"duration_s": duration})
+    res = _run_spec(spec, name)
     setup = {
         "experiment": name,
         "spec": spec.model_dump(mode="json"),
@@ -158,13 +173,28 @@ def _run(name: str, duration: float) -> tuple[RunResult, dict[str, Any]]:
         "reference": spec.reference.model_dump(mode="json"),
         "truth_modes": spec.rig.n_modes,
         "design_modes": res.meta["design_modes"],
-        "rig": {"delay_s": spec.rig.actuator.delay_s,
-                "encoder_counts_per_rev": spec.rig.params["encoder_counts_per_rev"],
-                "gauge_noise_v": spec.rig.gauge_noise_v},
+        "rig": _rig_summary(spec),
         "engine": res.meta["engine"],
         "duration_s": duration,
-    }  # fmt: skip
+    }
     return res, setup
+
+
+def _paper_gains_run(name: str, duration: float) -> tuple[RunResult, dict[str, Any]]:
+    """The same experiment with the law's paper-faithful gain preset (the paper's own,
+    delay-free loop: ``estimate="filtered"``) on the rig without transport delay, for the
+    paper-vs-simulation table beside the robust default gains."""
+    base = SPECS[name]
+    gains = {**preset_gains(base.controller.name, "paper"), **base.controller.gains}
+    spec = base.model_copy(
+        update={
+            "duration_s": duration,
+            "controller": base.controller.model_copy(update={"gains": gains}),
+            "rig": base.rig.updated({"delay_s": 0.0}),
+        }
+    )
+    res = _run_spec(ExperimentSpec.model_validate(spec.model_dump()), name)
+    return res, {"gains": res.meta["controller"]["gains"], "rig": _rig_summary(spec)}
 
 
 def fig7_open_loop_bending(duration: float = 10.0) -> PresetOutput:
@@ -217,23 +247,30 @@ def fig8_hub_free_fft(duration: float = 10.0) -> PresetOutput:
     return PresetOutput(metrics, setup, res, extras)
 
 
-def _step_preset(name: str, duration: float) -> PresetOutput:
-    res, setup = _run(name, duration)
+def _step_of(res: RunResult) -> dict[str, Any]:
     sm = step_metrics(
         res.t, res["true_tip_angle"], _STEP,
         torque=res["torque"], tip_deflection=res["true_tip_deflection"],
     )  # fmt: skip
     hub = step_metrics(res.t, res["true_hub_angle"], _STEP)
-    metrics = {
+    return {
         "tip": sm.to_dict(),
         "hub_settling_time_s": hub.settling_time if hub.settled else None,
         "hub_overshoot_percent": hub.overshoot,
     }
+
+
+def _step_preset(name: str, duration: float) -> PresetOutput:
+    res, setup = _run(name, duration)
+    metrics = _step_of(res)
+    paper, paper_setup = _paper_gains_run(name, duration)
+    metrics["paper_gains"] = {**_step_of(paper), **paper_setup}
     return PresetOutput(metrics, setup, res)
 
 
 def fig9_passivity_step(duration: float = 4.0) -> PresetOutput:
-    """Fig. 9: passivity-based PID, 1.57 rad step, PHYSICS.md §5 SI gains."""
+    """Fig. 9: passivity-based PID, 1.57 rad step, PHYSICS.md §5 SI gains (default, robust
+    estimate); ``paper_gains``: the paper-faithful preset on a delay-free rig."""
     return _step_preset("passivity_pid_step", duration)
 
 
@@ -242,9 +279,17 @@ def fig10_passivity_sine(duration: float = 20.0) -> PresetOutput:
 
     The feed-forward uses the reference's analytic acceleration (β = 0): the paper's β = 0.5 s
     read as a filter time constant would lag 90° at 2 rad/s (see ``passivity_pid``). The same
-    spec is ``flexlab simulate --preset passivity_pid_sine`` (``SPECS``).
+    spec is ``flexlab simulate --preset passivity_pid_sine`` (``SPECS``). ``paper_gains``:
+    the same with the paper-faithful gain preset on a delay-free rig.
     """
     res, setup = _run("passivity_pid_sine", duration)
+    metrics = _sine_of(res, duration)
+    paper, paper_setup = _paper_gains_run("passivity_pid_sine", duration)
+    metrics["paper_gains"] = {**_sine_of(paper, duration), **paper_setup}
+    return PresetOutput(metrics, setup, res)
+
+
+def _sine_of(res: RunResult, duration: float) -> dict[str, Any]:
     freq = _FIG10_REFERENCE["frequency_hz"]
     amplitude = _FIG10_REFERENCE["amplitude"]
     t_from = min(10.0, 0.5 * duration)
@@ -252,14 +297,13 @@ def fig10_passivity_sine(duration: float = 20.0) -> PresetOutput:
         res.t, res["reference"], res["true_tip_angle"], frequency_hz=freq, t_from=t_from
     )
     keep = res.t >= t_from
-    metrics = {
+    return {
         "tracking": tm.to_dict(),
         "phase_lag_deg": math.degrees(tm.phase_lag),
         "error_percent_of_amplitude": 100.0 * tm.max_error / amplitude,
         "peak_tip_deflection_m": float(np.max(np.abs(res["true_tip_deflection"][keep]))),
         "analysed_from_s": t_from,
     }
-    return PresetOutput(metrics, setup, res)
 
 
 def fig11_strain_feedback_step(duration: float = 4.0) -> PresetOutput:

@@ -63,6 +63,11 @@ def test_presets_write_json_without_a_plotter_and_say_which_rig(tmp_path: Path) 
     setup = doc["setup"]
     assert setup["engine"] == "loop" and setup["truth_modes"] == 5 and setup["design_modes"] == 3
     assert setup["rig"] == {"delay_s": 0.0, "encoder_counts_per_rev": 4096, "gauge_noise_v": 0.0}
+    # issue 12 item 8: the paper-faithful gains beside the defaults, with the rig they ran on
+    paper = metrics["paper_gains"]
+    assert paper["gains"]["estimate"] == "filtered" and paper["gains"]["kp"] == 3.0
+    assert paper["rig"]["delay_s"] == 0.0
+    assert paper["tip"]["rise_time"] == pytest.approx(metrics["tip"]["rise_time"], rel=0.05)
 
 
 def test_the_cli_sine_preset_is_fig10s_experiment() -> None:
