@@ -12,7 +12,9 @@ given on its command line, so the precedence is flag > environment > default.
 
 from __future__ import annotations
 
+import dataclasses
 import ipaddress
+import math
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -20,6 +22,7 @@ from pydantic import Field, SecretStr, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 import hw
+from controlcore.safety import SafetyLimits
 
 __all__ = ["Settings", "is_loopback"]
 
@@ -93,6 +96,12 @@ class Settings(BaseSettings):
         description="Give the loop process the last CPU (pinned, raised priority where allowed) "
         "and keep the server's threads on the others (needs >= 2 CPUs).",
     )
+    loop_limits: dict[str, float] = Field(
+        default_factory=dict,
+        description="Overrides of the supervisor's SafetyLimits (JSON in the environment), "
+        'e.g. {"max_stall_s": 0.005} (one cycle this late while running → FAULT; the default '
+        "is 5 ms) or max_overruns_per_second. Sim backend only.",
+    )
     ring_seconds: float = Field(
         120.0, gt=1.0, le=3600.0, description="[s] history kept in the loop's ring buffer."
     )
@@ -159,6 +168,18 @@ class Settings(BaseSettings):
         kinds = hw.backend_kinds()
         if v not in kinds:
             raise ValueError(f"unknown backend {v!r}; choose from {', '.join(kinds)}")
+        return v
+
+    @field_validator("loop_limits")
+    @classmethod
+    def _known_limits(cls, v: dict[str, float]) -> dict[str, float]:
+        known = {f.name for f in dataclasses.fields(SafetyLimits)} - {"torque_limit_nm"}
+        unknown = sorted(set(v) - known)
+        if unknown:
+            raise ValueError(f"unknown limit(s) {unknown}; choose from {sorted(known)}")
+        bad = sorted(k for k, x in v.items() if not (math.isfinite(x) and x > 0))
+        if bad:
+            raise ValueError(f"limit(s) {bad} must be finite and > 0")
         return v
 
     @field_validator("allowed_hosts", mode="before")

@@ -27,6 +27,7 @@ import numpy as np
 from controlcore.controllers import gain_schemas
 from controlcore.loop import ControlLoop, LoopCommandError
 from controlcore.loop_process import LoopProcess
+from controlcore.safety import SafetyLimits
 
 from . import viz
 from .config import Settings
@@ -111,6 +112,14 @@ class Lab:
         )
         self._closed = False
 
+    def _limits(self) -> SafetyLimits | None:
+        """The loop's limits when the settings change them (else the loop's defaults)."""
+        overrides = self.settings.loop_limits
+        torque = self.rig.torque_limit_nm()
+        if not overrides or torque is None:
+            return None
+        return SafetyLimits(torque_limit_nm=torque, **overrides)
+
     def _make_loop(self) -> Any:
         s = self.settings
         factory = self.rig.factory()
@@ -122,9 +131,14 @@ class Lab:
                 ring_seconds=s.ring_seconds,
                 spin_s=spin,
                 isolate_cpu=s.loop_isolate_cpu,
+                limits=self._limits(),
             )
         return ControlLoop(
-            factory(), rate_hz=self.rate_hz, ring_seconds=s.ring_seconds, spin_s=s.loop_spin_s or 0
+            factory(),
+            rate_hz=self.rate_hz,
+            ring_seconds=s.ring_seconds,
+            spin_s=s.loop_spin_s or 0,
+            limits=self._limits(),
         )
 
     # --- lifecycle -----------------------------------------------------------------------

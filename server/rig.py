@@ -56,6 +56,17 @@ class Rig:
             return functools.partial(self.sim_config.build, self.rate_hz, "realtime")
         return functools.partial(hw.make_backend, self.kind, **self._options)
 
+    def torque_limit_nm(self) -> float | None:
+        """The simulated rig's torque limit [N m] (None: a hardware rig, known only to it)."""
+        if self.sim_config is None:
+            return None
+        rig = self.sim_config.build(self.rate_hz, "virtual")
+        rig.configure()
+        try:
+            return float(rig.capabilities.torque_limit_nm)
+        finally:
+            rig.close()
+
     def experiment_config(self, changes: dict[str, Any] | None = None) -> SimRigConfig:
         """The rig an experiment runs on: this one (or the paper rig) with ``changes``."""
         config = self.sim_config or SimRigConfig()

@@ -38,10 +38,12 @@ class LiveServer:
     data_dir: Path
     proc: subprocess.Popen[bytes]
     env: dict[str, str] = field(default_factory=dict)
+    log_path: Path | None = None
 
     def tail(self, n: int = 3000) -> str:
         """The end of the server's log (for an assertion's message)."""
-        return (self.data_dir / "server.log").read_text(errors="replace")[-n:]
+        path = self.log_path or self.data_dir / "server.log"
+        return path.read_text(errors="replace")[-n:]
 
     @property
     def ws_url(self) -> str:
@@ -59,8 +61,11 @@ class LiveServer:
         return self.proc.returncode
 
 
-def start_server(data_dir: Path, **settings: str) -> LiveServer:
-    """Start a server with ``FLEXLAB_<KEY>=value`` settings and wait until it is healthy."""
+def start_server(data_dir: Path, *, log_path: Path | None = None, **settings: str) -> LiveServer:
+    """Start a server with ``FLEXLAB_<KEY>=value`` settings and wait until it is healthy.
+
+    The log goes to ``log_path`` (default ``data_dir/server.log``).
+    """
     data_dir.mkdir(parents=True, exist_ok=True)
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -73,10 +78,16 @@ def start_server(data_dir: Path, **settings: str) -> LiveServer:
         "FLEXLAB_LECTURER_TOKEN": LECTURER_TOKEN,
         "FLEXLAB_LOG_LEVEL": "warning",
         "FLEXLAB_SIMULATE_MAX_DURATION_S": "5",
+        # The suite shares 2 cores with other work (load 5-12 seen): single 5-10 ms stalls and
+        # bursts of overruns are routine there and would fault most runs at the loop's
+        # default limits. Tests about those limits pass their own.
+        "FLEXLAB_LOOP_LIMITS": '{"max_stall_s": 0.2, "max_overruns_per_second": 900, '
+        '"max_consecutive_overruns": 200}',
     }
     env.update({f"FLEXLAB_{k.upper()}": str(v) for k, v in settings.items()})
     full_env = {**os.environ, **env, "PYTHONPATH": str(ROOT)}
-    log = open(data_dir / "server.log", "ab")  # noqa: SIM115 - lives as long as the process
+    log_path = log_path or data_dir / "server.log"
+    log = open(log_path, "ab")  # noqa: SIM115 - lives as long as the process
     proc = subprocess.Popen(
         [sys.executable, str(SERVE), str(sock.fileno())],
         pass_fds=(sock.fileno(),),
@@ -87,7 +98,7 @@ def start_server(data_dir: Path, **settings: str) -> LiveServer:
     )
     sock.close()
     url = f"http://127.0.0.1:{port}"
-    server = LiveServer(url, port, data_dir, proc, env)
+    server = LiveServer(url, port, data_dir, proc, env, log_path)
     # A bound, not a wait: a loaded 2-core machine has taken 8-30 s to import and start.
     deadline = time.monotonic() + 120.0
     with httpx.Client(timeout=1.0) as client:

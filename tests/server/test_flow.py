@@ -69,7 +69,9 @@ def test_full_flow_csv_equals_stream(live: LiveServer, operator: httpx.Client) -
     if completed:
         assert mode[-1] == 0
         t = data[:, header.index("t")]
-        assert 1.0 - 2e-3 <= t[-2] - t[0] <= 1.0  # 1 s of loop time, from the loop's clock
+        # 1 s of loop time, from the loop's clock: the last RUNNING row is before it, the end
+        # row is the cycle that saw it elapse (skipped deadlines may leave a gap before it).
+        assert t[-2] - t[0] < 1.0 <= t[-1] - t[0] + 1e-9
 
 
 def test_run_stopped_by_operator(live: LiveServer, operator: httpx.Client) -> None:
@@ -89,7 +91,9 @@ def test_run_stopped_by_operator(live: LiveServer, operator: httpx.Client) -> No
         return
     assert meta["status"] == "stopped" and meta["end_reason"] == "stop", meta
     if meta["end_reason"] == "stop":
-        assert meta["n_samples"] > 300
+        # 0.5 s of wall time: executed or skipped, the cycles cover it (a loaded machine
+        # skips deadlines rather than run late)
+        assert meta["rows_recorded"] + meta["cycles_skipped"] > 450, meta
         assert "tracking_hub_angle" in meta["metrics"]
 
 
