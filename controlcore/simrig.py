@@ -68,11 +68,21 @@ from .plant import discretize, split_gammas
 from .sensors import Encoder, StrainGauges, saturate
 from .signals import DeviceStatus, Reading
 
-__all__ = ["SimRig", "ActuatorOptions", "MotorOptions", "SimRigConfig", "SimRigConfigError"]
+__all__ = [
+    "SimRig",
+    "ActuatorOptions",
+    "MotorOptions",
+    "SimRigConfig",
+    "SimRigConfigError",
+    "DEFAULT_TRANSPORT_DELAY_S",
+]
 
 FloatArray = npt.NDArray[np.float64]
 Clock = Literal["realtime", "virtual"]
 _MAX_DELAY_S = 0.1
+#: Transport delay of the default simulated rig (``SimRigConfig()``: the lab's sim backend,
+#: experiments, presets) [s]. ``SimRig(...)``'s keywords and ``ActuatorOptions()`` stay ideal.
+DEFAULT_TRANSPORT_DELAY_S = 0.0
 
 
 def _check_nonneg(obj: object, names: tuple[str, ...]) -> None:
@@ -155,7 +165,9 @@ class SimRigConfig(BaseModel):
         description="FlexLinkParams of the simulated rig (SI; omitted fields: the paper rig)",
     )
     n_modes: int = Field(5, ge=1, le=20, description="flexible modes simulated")
-    actuator: ActuatorOptions = Field(default_factory=ActuatorOptions)
+    actuator: ActuatorOptions = Field(
+        default_factory=lambda: ActuatorOptions(delay_s=DEFAULT_TRANSPORT_DELAY_S)
+    )
     motor: MotorOptions | None = Field(None, description="motor + current loop (None: ideal)")
     gauge_noise_v: float = Field(0.0, ge=0.0, le=1.0, description="[V] rms noise per channel")
     gauge_offset_v: float = Field(0.0, ge=-10.0, le=10.0, description="[V] offset per channel")
