@@ -432,3 +432,172 @@ def test_without_bumpless_preparation_the_switch_would_jump(
     compensator and feed-forward starting from rest) jumps the torque by well over 0.1 N·m."""
     res, k = _switch_run(fine_models, "passivity_pid", bumpless=False)
     assert abs(res.torque[k] - res.torque[k - 1]) > 0.1
+
+
+# --- the rig's delay, quantisation and noise (issue 12) -------------------------------------
+def rig_step(name: str, delay_s: float, duration: float = 4.0, **gains: Any) -> dict[str, float]:
+    """A 1.57 rad step on the sim rig through the loop (``run_experiment``): 5-mode plant,
+    4096-count encoder, 5 mV rms gauge noise, transport delay ``delay_s``; metrics of the true
+    tip angle, torque rms and saturated samples after 3 s."""
+    from controlcore.experiment import run_experiment
+
+    spec = {
+        "controller": {"name": name, "gains": gains},
+        "reference": {"kind": "step", "amplitude": STEP},
+        "duration_s": duration,
+        "rig": {"actuator": {"delay_s": delay_s}, "gauge_noise_v": 0.005},
+    }
+    r = run_experiment(spec)
+    m = step_metrics(
+        r.t,
+        r["true_tip_angle"],
+        STEP,
+        initial=0.0,
+        torque=r["torque"],
+        tip_deflection=r["true_tip_deflection"],
+    )
+    late = r["torque"][r.t >= 3.0]
+    late = late if late.size else np.zeros(1)  # a faulted run may end before 3 s
+    limit = 5.0
+    return {
+        "settling": m.settling_time,
+        "peak_tip": m.peak_tip_deflection,
+        "overshoot": m.overshoot,
+        "rms_after_3s": float(np.sqrt(np.mean(late**2))),
+        "saturated_after_3s": int(np.count_nonzero(np.abs(late) >= limit - 1e-9)),
+        "mode": r.meta["mode"],
+    }
+
+
+# Measured (delay 0 / 1 / 2 ms): strain feedback settles in 1.016 / 1.017 / 1.018 s with
+# 110.8 mm peak tip deflection, torque rms after 3 s 0.016 N·m; passivity PID 0.798 / 0.800 /
+# 0.801 s, 92.5 mm, 0.010 N·m. ±5 % on settling and peak deflection catches a regression;
+# the issue's targets (1.5 s / 2.0 s, 0.1 N·m, no saturation) are asserted as well.
+ROBUST = {
+    "strain_feedback": {"settling": 1.017, "peak_tip": 0.1108, "target": 1.5},
+    "passivity_pid": {"settling": 0.800, "peak_tip": 0.0925, "target": 2.0},
+}
+
+
+@pytest.mark.parametrize("name", sorted(ROBUST))
+@pytest.mark.parametrize("delay_s", [0.0, 0.001, 0.002])
+def test_the_default_gains_survive_the_rigs_delay_quantisation_and_noise(
+    name: str, delay_s: float
+) -> None:
+    expected = ROBUST[name]
+    m = rig_step(name, delay_s)
+    assert m["mode"] == "IDLE"  # the run completed, no fault
+    assert m["settling"] <= expected["target"]
+    assert m["settling"] == pytest.approx(expected["settling"], rel=0.05)
+    assert m["peak_tip"] == pytest.approx(expected["peak_tip"], rel=0.05)
+    assert m["rms_after_3s"] <= 0.1
+    assert m["saturated_after_3s"] == 0
+
+
+def test_the_papers_delay_free_gains_limit_cycle_at_1_ms() -> None:
+    """The preset "paper" is the issue's turn-1 loop: at 1 ms of delay it shakes the beam at
+    the torque limit (measured 4.2 N·m rms, 54 % of samples saturated after 3 s) — unless the
+    supervisor stops it, which is a fault, not a completed run."""
+    from controlcore.controllers import preset_gains
+
+    m = rig_step("strain_feedback", 0.001, **preset_gains("strain_feedback", "paper"))
+    assert m["mode"] == "FAULT" or (m["rms_after_3s"] > 1.0 and m["saturated_after_3s"] > 100)
+    schemas = gain_schemas()
+    assert schemas["strain_feedback"]["presets"]["paper"]["estimate"] == "filtered"
+    assert schemas["passivity_pid"]["presets"]["paper"]["wf"] == 400.0
+
+
+# --- measured time ---------------------------------------------------------------------------
+def _jittered_times(n: int, seed: int = 3) -> np.ndarray:
+    """Reading times with ±40 % jitter around 1 ms and two stalls (12 and 30 periods)."""
+    rng = np.random.default_rng(seed)
+    h = 1e-3 * (1.0 + rng.uniform(-0.4, 0.4, n))
+    h[n // 3] = 12e-3
+    h[2 * n // 3] = 30e-3
+    h[n // 2] = 1e-3  # and one nominal interval
+    return np.concatenate([[0.0], np.cumsum(h[:-1])])
+
+
+def test_the_observer_tracks_a_free_beam_read_at_irregular_instants(design: FlexLinkModel) -> None:
+    """The design model ringing freely (τ = 0), read at jittered instants with stalls: the
+    filter propagates over each measured interval, so its estimate stays on the true state
+    (rate error below 2 % of the peak rate). Predicting one nominal period per reading instead
+    (the old assumption) is off by the stall's whole motion."""
+    from controlcore.plant import discretize
+
+    ctrl = make_controller("strain_feedback", model=design)  # the observer lqr and pid share
+    obs = ctrl._observer  # type: ignore[attr-defined]
+    times = _jittered_times(200)
+    s0 = np.zeros(design.n_states)
+    s0[design.n_modes + 1] = 2.0  # hub spinning at 2 rad/s
+    s0[1] = 0.01  # and the beam bent
+    C = np.vstack([design.output_matrix("hub_angle"), design.output_matrix("strain")])
+    m = Measurement(strains=np.zeros(3), modal=np.zeros(3), modal_rate=np.zeros(3))
+    s, t_prev, worst, peak = s0.copy(), 0.0, 0.0, 0.0
+    for k, t in enumerate(times):
+        Phi, _ = discretize(design.A, design.B, t - t_prev) if t > t_prev else (np.eye(s.size), 0)
+        s = Phi @ s
+        t_prev = t
+        y = C @ s
+        m.t, m.hub_angle, m.strains[:] = float(t), float(y[0]), y[1:]
+        if k == 0:
+            obs.prime(m)
+            obs.state.xbar[:] = s  # start on the truth: the test is about propagation
+        x = obs.correct(m)
+        obs.commit(0.0)
+        if k > 20:
+            worst = max(worst, abs(x[design.n_modes + 1] - s[design.n_modes + 1]))
+        peak = max(peak, abs(s[design.n_modes + 1]))
+    assert worst < 0.02 * peak
+
+
+def test_a_stall_mid_move_is_not_read_as_a_fast_move(design: FlexLinkModel) -> None:
+    """A 30 ms gap between readings while the hub turns at ≈ 2 rad/s (the rig holds the last
+    torque). With the measured interval the rate estimate stays ≈ 2 rad/s, so the first torque
+    after the stall is within 0.5 N·m of the one a stall-free run gives at that instant; with
+    an assumed 1 ms the estimator would read 30× the rate (−kv·60 rad/s: far past the limit)."""
+    from controlcore.estimation import Estimator
+    from controlcore.simrig import SimRig
+
+    def run(stall: bool, estimate: str) -> tuple[float, float]:
+        """(torque, rate estimate) of the first cycle after the stall (k = 330)."""
+        rig = SimRig(clock="virtual")
+        rig.configure()
+        rig.activate()
+        est = Estimator(design)
+        ctrl = make_controller("strain_feedback", model=design, estimate=estimate)
+        ref = Step(STEP)
+        for k in range(331):
+            if stall and 300 <= k < 330:
+                rig.advance(1e-3)  # no reading, no command: the rig holds the old torque
+                continue
+            r = rig.read()
+            m = est.update(r)
+            tau = ctrl.update(m, ref.evaluate(r.t))
+            rig.write(max(-5.0, min(5.0, tau)))
+            rig.advance(1e-3)
+        return tau, m.hub_rate
+
+    for estimate in ("observer", "filtered"):
+        tau_stall, rate = run(True, estimate)
+        tau_free, _ = run(False, estimate)
+        assert 0.5 < rate < 5.0, estimate
+        assert abs(tau_stall - tau_free) < 0.5, (estimate, tau_stall, tau_free)
+
+
+def test_integrators_integrate_over_the_measured_interval(design: FlexLinkModel) -> None:
+    """A constant 0.1 rad error read every 2 ms (the controller built for 1 ms): after 0.5 s the
+    passivity PID's integral is ki·e·0.5 s, not ki·e·0.25 s; the LQR's z is e·0.5 s."""
+    pid = make_controller("passivity_pid", model=design, estimate="filtered", ki=0.6)
+    lqr = make_controller("lqr", model=design, q_integral=5.0, integral_zone=1.0)
+    m = Measurement(strains=np.zeros(3), modal=np.zeros(3), modal_rate=np.zeros(3))
+    m.hub_angle = 0.4
+    for k in range(251):
+        m.t = 2e-3 * k
+        pid.update(m, RefSample(0.5))
+        lqr.update(m, RefSample(0.5))
+    # The first update has no previous reading and counts one nominal period.
+    expected = 0.6 * 0.1 * (1e-3 + 0.5)
+    assert pid._integral == pytest.approx(expected, rel=1e-9)  # type: ignore[attr-defined]
+    # The LQR integrates its filtered angle, which converges onto the constant reading.
+    assert lqr._z == pytest.approx(-0.1 * 0.5, rel=0.05)  # type: ignore[attr-defined]

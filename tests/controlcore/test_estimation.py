@@ -153,3 +153,38 @@ def test_rate_estimates_follow_a_real_motion() -> None:
     # torque step. The bound leaves 20 % headroom over that.
     assert np.sqrt(np.mean(err**2)) < 0.1 * np.abs(true).max()
     assert np.abs(err).max() < 0.3 * np.abs(true).max()
+
+
+def test_rates_use_the_measured_interval_between_readings(model3) -> None:
+    """A hub turning at 2 rad/s and a beam deflecting at 0.01 m/s, read at jittered instants
+    (±40 % around 1 ms) with a 25 ms stall: the Tustin rates over the measured intervals stay on
+    the true slopes (a Tustin differentiator of a ramp is exact once its start-up decayed;
+    0.5 % here). With the nominal 1 ms the stall alone would read as 50 rad/s. A repeated
+    reading (same t) changes nothing."""
+    rng = np.random.default_rng(5)
+    h = 1e-3 * (1.0 + rng.uniform(-0.4, 0.4, 300))
+    h[150] = 25e-3
+    times = np.concatenate([[0.0], np.cumsum(h)])
+    est = Estimator(model3, 1e-3)
+    q_rate = np.array([0.01, 0.0, 0.0])
+    S = model3.strain_matrix()
+    for k, t in enumerate(times):
+        m = est.update(Reading(t=float(t), hub_angle=2.0 * t, strains=S @ (q_rate * t)))
+        if k > 30:
+            assert m.hub_rate == pytest.approx(2.0, rel=5e-3), k
+            np.testing.assert_allclose(m.modal_rate, q_rate, atol=5e-5)
+    rate, modal_rate = m.hub_rate, m.modal_rate.copy()
+    m = est.update(Reading(t=float(times[-1]), hub_angle=2.0 * times[-1], strains=S @ (q_rate * t)))
+    assert m.hub_rate == rate and np.array_equal(m.modal_rate, modal_rate)
+
+
+def test_filtered_derivative_takes_the_interval() -> None:
+    d = FilteredDerivative(1e-3, 300.0, 1)
+    d.reset(np.zeros(1))
+    t, out = 0.0, 0.0
+    for k in range(1, 300):
+        h = 2e-3 if k % 2 else 0.5e-3
+        t += h
+        out = d.update(np.array([3.0 * t]), h)[0]
+    assert out == pytest.approx(3.0, rel=1e-6)
+    assert d.update(np.array([3.0 * t]), 0.0)[0] == out  # h <= 0: unchanged
