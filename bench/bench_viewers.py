@@ -42,7 +42,7 @@ SCENE_HZ = 30.0  # samples per second handed to the scene (Settings.scene_hz def
 # --- the viewers' process ----------------------------------------------------------------------
 async def _viewer(url: str, protocol: str, stop_at: float, start_at: float, out: dict) -> None:
     import websockets
-    from viz_viewers import CAMERA_HELLO
+    from viz_viewers import CAMERA_HELLO  # imported before the clock starts (viewers_child)
 
     async with websockets.connect(
         url, subprotocols=[websockets.Subprotocol(protocol)], max_size=None, compression=None
@@ -64,12 +64,23 @@ async def _viewer(url: str, protocol: str, stop_at: float, start_at: float, out:
 async def _viewers(url: str, protocol: str, n: int, warmup: float, seconds: float) -> list[dict]:
     start_at = time.monotonic() + warmup
     stop_at = start_at + seconds
+
+    async def announce(line: str, at: float) -> None:
+        await asyncio.sleep(max(0.0, at - time.monotonic()))
+        print(line, flush=True)  # the parent's CPU window follows the viewers' own
+
     outs = [{"bytes": 0, "frames": 0} for _ in range(n)]
-    await asyncio.gather(*(_viewer(url, protocol, stop_at, start_at, o) for o in outs))
+    await asyncio.gather(
+        announce("start", start_at),
+        announce("stop", stop_at),
+        *(_viewer(url, protocol, stop_at, start_at, o) for o in outs),
+    )
     return outs
 
 
 def viewers_child(url: str, protocol: str, n: int, warmup: float, seconds: float) -> None:
+    import viz_viewers  # noqa: F401 - the imports take seconds on a loaded VM: before the clock
+
     outs = asyncio.run(_viewers(url, protocol, n, warmup, seconds))
     print(json.dumps(outs), flush=True)
 
@@ -137,10 +148,13 @@ def measure(
     received, over ``seconds``."""
     cmd = [sys.executable, __file__, "--child", url, protocol, str(n), str(warmup), str(seconds)]
     child = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT)
-    time.sleep(warmup)  # pacing: the window starts when the child starts counting
+    assert child.stdout is not None
+    if child.stdout.readline().strip() != "start":
+        raise RuntimeError("the viewers' process did not start")
     c0, w0 = time.process_time(), time.monotonic()
     s0 = _cpu_s(scene_pid) if scene_pid else 0.0
-    time.sleep(seconds)
+    if child.stdout.readline().strip() != "stop":
+        raise RuntimeError("the viewers' process did not finish")
     c1, w1 = time.process_time(), time.monotonic()
     s1 = _cpu_s(scene_pid) if scene_pid else 0.0
     out, _ = child.communicate(timeout=60)

@@ -526,3 +526,33 @@ def test_a_scene_process_draws_the_newest_ring_row_and_serves_viewers_through_th
         assert not proc.alive
     finally:
         ring.close()  # the owner's close unlinks the segment
+
+
+def hides_ghost(m: dict) -> bool:
+    """viser's message hiding the client-scoped ghost that shadows the shared one."""
+    return (
+        m["type"] == "SetSceneNodeVisibilityMessage"
+        and m["name"] == "/ghost/beam"
+        and (m["visible"] is False)
+    )
+
+
+def test_hiding_the_ghost_hides_it_for_that_viewer_only(
+    live: tuple[str, FastAPI], scene: BeamScene
+) -> None:
+    base, _ = live
+    a, b = Viewer(base), Viewer(base)
+    try:
+        ua = a.gui_uuid("Reference ghost")
+        b.gui_uuid("Reference ghost")
+        a.send_gui(ua, False)
+        # A gets an invisible client-scoped /ghost/beam that shadows the shared ghost.
+        a.wait_for(hides_ghost, 10.0)
+        draw(scene, {"t": 900.0, "hub_angle": 0.5})  # a frame that B would see too
+        b.wait_for(lambda m: m.get("name") == "/hub" and m["type"] == "SetOrientationMessage")
+        assert not any(hides_ghost(m) for m in b.seen)
+        assert sorted(p.ghost for p in scene.viewer_prefs().values()) == [False, True]
+    finally:
+        a.close()
+        b.close()
+    wait_until(lambda: scene.viewer_prefs() == {}, 10.0, "viewers released")

@@ -90,12 +90,6 @@ class EmulatedBoard:
         self.rig.configure()
         self.rig.activate()
 
-    def power_up(self) -> None:
-        """Power cycle the board (the arm keeps its state)."""
-        before = self.core.output_torque_nm
-        self.core.power_up()
-        self.note_output(before)
-
     def reset(self) -> None:
         """Reboot the board and put the arm back at rest."""
         self.estop = False

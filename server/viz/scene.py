@@ -419,27 +419,19 @@ class BeamScene:
             if accepted != shown:  # NaN, ±inf or out of range: show the client what is used
                 handle.value = accepted
 
-        @exaggeration.on_update
-        def _(_: Any) -> None:
-            view.prefs = view.prefs.with_exaggeration(exaggeration.value)
+        def read_controls(_: Any = None) -> None:
+            # Every control read back and checked at each change (cheap, and an update that
+            # arrived before the callbacks were attached is picked up by the call below).
+            prefs = view.prefs.with_exaggeration(exaggeration.value).with_strain_range_ue(
+                strain.value
+            )
+            view.prefs = replace(prefs, ghost=bool(ghost.value), trail=bool(trail.value))
             numeric(exaggeration, exaggeration.value, view.prefs.exaggeration)
-            self._view_changed(view)
-
-        @strain.on_update
-        def _(_: Any) -> None:
-            view.prefs = view.prefs.with_strain_range_ue(strain.value)
             numeric(strain, strain.value, view.prefs.strain_range_ue)
             self._view_changed(view)
 
-        @ghost.on_update
-        def _(_: Any) -> None:
-            view.prefs = replace(view.prefs, ghost=bool(ghost.value))
-            self._view_changed(view)
-
-        @trail.on_update
-        def _(_: Any) -> None:
-            view.prefs = replace(view.prefs, trail=bool(trail.value))
-            self._view_changed(view)
+        for handle in (exaggeration, strain, ghost, trail):
+            handle.on_update(read_controls)
 
         @top.on_click
         def _(_: Any) -> None:
@@ -449,6 +441,7 @@ class BeamScene:
         def _(_: Any) -> None:
             self._apply_camera(client, "oblique")
 
+        read_controls()
         with self._lock:
             self._views[client.client_id] = view
 
