@@ -46,19 +46,29 @@ def step_of(loop: ControlLoop):
     )
 
 
-def test_sim_loop_at_1_khz_holds_the_step() -> None:
-    """Paper Fig. 11 on the 5-mode sim: measured settling 1.04 s, overshoot 0.07 %."""
+@pytest.mark.parametrize(
+    ("estimate", "settling_s", "peak_tip_m"),
+    [("observer", 1.047, 0.1107), ("filtered", 1.065, 0.1084)],
+)
+def test_sim_loop_at_1_khz_holds_the_step(
+    estimate: str, settling_s: float, peak_tip_m: float
+) -> None:
+    """Paper Fig. 11 on the 5-mode sim (hub angle from the encoder, estimated tip deflection),
+    fed by the delay observer (default) and by the paper's filtered rate. Measured: settling
+    1.047 s / 1.065 s, overshoot 0.05 %, peak estimated tip deflection 110.7 / 108.4 mm;
+    ±5 % catches a regression."""
     loop = ControlLoop(SimRig(clock="virtual"), rate_hz=1000.0, virtual_time=True)
     try:
-        loop.set_controller("strain_feedback", STRAIN_FB)
+        loop.set_controller("strain_feedback", {**STRAIN_FB, "estimate": estimate})
         loop.set_reference(STEP)
         loop.run(duration_s=2.0)
         loop.run_for(2.2)
         st = loop.status()
         assert st["mode"] == "IDLE" and st["reason"] == "run complete"
         m = step_of(loop)
-        assert m.settling_time <= 1.3
-        assert m.overshoot <= 2.0
+        assert m.settling_time == pytest.approx(settling_s, rel=0.05)
+        assert m.peak_tip_deflection == pytest.approx(peak_tip_m, rel=0.05)
+        assert m.overshoot <= 1.0
         assert abs(m.steady_state_error) < 2e-3  # ~one encoder count
     finally:
         loop.shutdown()
@@ -110,10 +120,11 @@ def test_serial_loop_at_1_khz_holds_the_step(emulator: EmulatorProcess) -> None:
 
     The board samples on its own clock and applies commands on receipt, so the loop acts on
     samples 0..1 period old (+ pty transit, ~0.2 ms): about 0.7 ms of extra delay at 1 kHz.
-    With the paper gains the loop tolerates ~1 ms (sim + 1 ms actuator delay: settling
-    1.84 s, 4.6 % overshoot) but not 2 ms (unstable, also for g = 0), so the real-time serial
-    loop runs at 1 kHz: at 500 Hz the unsynchronised sampling alone costs ~1.2 ms on average
-    and up to 2.2 ms. The lockstep test above shows the path itself adds nothing."""
+    The paper's delay-free loop (preset "paper", the Tustin rate) is unstable from ~0.3 ms
+    (controlcore.margins) and limit-cycles at 1 ms; the default strain feedback is fed by the
+    delay observer, which tolerates 4.8 ms in total even when the rig reports no delay, so the
+    unsynchronised sampling is inside its margin. The lockstep test above shows the path
+    itself adds nothing."""
     rate = 1000
     period = 1.0 / rate
 
