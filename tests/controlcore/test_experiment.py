@@ -15,8 +15,9 @@ from controlcore.model import FlexLinkModel
 from controlcore.signals import SampleSchema
 
 # A 32-bit gauge ADC: its quantum (20 V / 2³², 3.6e-12 of strain at 1312.5 V per unit strain)
-# is far below anything the controllers react to, so both engines see ideal gauges.
-IDEAL_RIG = {"params": {"adc_bits": 32}}
+# is far below anything the controllers react to, so both engines see ideal gauges; no
+# transport delay (the fast engine models none), whatever the default rig's is.
+IDEAL_RIG = {"params": {"adc_bits": 32}, "actuator": {"delay_s": 0.0}}
 STEP = {"kind": "step", "amplitude": 1.57}
 
 
@@ -143,7 +144,7 @@ def test_passivity_sine_tracks_the_amplitude_not_22_percent_more() -> None:
     from controlcore.experiments import SPECS
 
     spec = SPECS["passivity_pid_sine"].model_copy(update={"duration_s": 8.0})
-    res = run_experiment(spec, engine="fast")
+    res = run_experiment(spec)
     tr = res.metrics["tracking_true_tip_angle"]
     assert 0.97 < tr["gain"] < 1.12
     late = res.t > 4.0
@@ -211,7 +212,9 @@ def test_with_gauge_noise_both_engines_run_the_same_sensor_chain_bit_for_bit() -
     """With noise the fast engine takes simulate's general path: the same StrainGauges (seeded
     alike, 16-bit ADC), Estimator and law as the loop on the SimRig, so every sample is equal;
     another seed gives other noise and another torque."""
-    spec = _spec(duration_s=0.5, rig={"gauge_noise_v": 0.005}, seed=7)
+    spec = _spec(
+        duration_s=0.5, rig={"gauge_noise_v": 0.005, "actuator": {}}, seed=7
+    )  # {}: ideal actuator
     loop, fast = run_experiment(spec), run_experiment(spec, engine="fast")
     for name in ("hub_angle", "strain_0", "torque", "true_tip_angle"):
         np.testing.assert_array_equal(loop[name], fast[name])

@@ -14,6 +14,7 @@ from controlcore.experiments import (
     run_preset,
     servo_held_hub_frequencies,
 )
+from controlcore.simrig import DEFAULT_TRANSPORT_DELAY_S
 from server.plots import write_preset_figure
 
 
@@ -62,7 +63,11 @@ def test_presets_write_json_without_a_plotter_and_say_which_rig(tmp_path: Path) 
     assert doc["metrics"] == metrics and "png" not in doc
     setup = doc["setup"]
     assert setup["engine"] == "loop" and setup["truth_modes"] == 5 and setup["design_modes"] == 3
-    assert setup["rig"] == {"delay_s": 0.0, "encoder_counts_per_rev": 4096, "gauge_noise_v": 0.0}
+    assert setup["rig"] == {
+        "delay_s": DEFAULT_TRANSPORT_DELAY_S,
+        "encoder_counts_per_rev": 4096,
+        "gauge_noise_v": 0.0,
+    }
     # issue 12 item 8: the paper-faithful gains beside the defaults, with the rig they ran on
     paper = metrics["paper_gains"]
     assert paper["gains"]["estimate"] == "filtered" and paper["gains"]["kp"] == 3.0

@@ -310,7 +310,10 @@ def test_sim_rig_config_builds_updates_and_names_the_field() -> None:
     from controlcore.simrig import SimRigConfig, SimRigConfigError
 
     cfg = SimRigConfig()
-    assert cfg.n_modes == 5 and cfg.actuator.delay_s == 0.0  # default delay stays 0 for now
+    from controlcore.simrig import DEFAULT_TRANSPORT_DELAY_S
+
+    assert cfg.n_modes == 5 and cfg.actuator.delay_s == DEFAULT_TRANSPORT_DELAY_S
+    assert ActuatorOptions().delay_s == 0.0  # the keyword-built rig stays ideal
     new = cfg.updated({"payload_mass": 0.1, "delay_s": 0.0015, "encoder_counts_per_rev": 1024})
     assert new.params["payload_mass"] == 0.1 and cfg.params["payload_mass"] == 0.0
     rig = new.build(500.0, "virtual")
