@@ -7,7 +7,15 @@ cost on an unpreempted core; the median is reported too). The same loop around a
 function ``f(m, r) -> 0.0`` is the baseline, so the ratios stay meaningful on another machine.
 The references' ``evaluate`` (also on the real-time path) are measured the same way.
 
-Run:  .venv/bin/python bench/bench_controllers.py [--write]   (--write updates bench/RESULTS.md)
+Issue 12: strain feedback and the passivity PID are fed by the delay observer
+(``controllers.observer.DelayObserver``: Kalman correction, prediction to the torque's landing
+instant, prediction of the next state) instead of the loop estimator's Tustin rates; rows
+``estimate=filtered`` are the old path, and the observer's own cycle is timed against the
+loop's ``Estimator.update`` in the same process (the ratio is printed). The margin analysis
+(``controlcore.margins``, off the real-time path) is timed per call.
+
+Run:  .venv/bin/python bench/bench_controllers.py [--write] [--repeat N]
+      (--write updates bench/RESULTS.md; --repeat 5 for one short run)
 """
 
 from __future__ import annotations
@@ -24,10 +32,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from controlcore.controllers import controller_classes, make_controller  # noqa: E402
+from controlcore.estimation import Estimator  # noqa: E402
+from controlcore.margins import margins  # noqa: E402
 from controlcore.model import FlexLinkModel  # noqa: E402
-from controlcore.references import Sine, Step, Trapezoid  # noqa: E402
+from controlcore.references import Shaped, Sine, Step, Trapezoid  # noqa: E402
 from controlcore.shaping import shaper_from_model  # noqa: E402
-from controlcore.signals import Measurement, RefSample  # noqa: E402
+from controlcore.signals import Measurement, Reading, RefSample  # noqa: E402
 
 N = 5_000
 REPEAT = 25
@@ -73,8 +83,32 @@ def _time_evaluate(evaluate: Callable[[float], RefSample], m: Measurement) -> li
     return out
 
 
+def _time_estimators(model: FlexLinkModel) -> list[tuple[str, Callable]]:
+    """The loop's Estimator.update and the delay observer's cycle, same readings."""
+    est = Estimator(model, DT)
+    ctrl = make_controller("strain_feedback", model=model, dt=DT, delay_s=1e-3)
+    obs = ctrl._observer  # type: ignore[attr-defined]
+    reading = Reading(t=0.0, hub_angle=0.8, strains=np.array([3e-4, -1e-4, 5e-5]))
+
+    def estimator(m: Measurement, r: RefSample) -> float:
+        reading.t = m.t
+        return est.update(reading).hub_rate
+
+    def observer(m: Measurement, r: RefSample) -> float:
+        obs.correct(m)
+        rate = obs.land()[model.n_modes + 1]
+        obs.commit(0.1)
+        return rate
+
+    return [
+        ("Estimator.update (loop estimator: Tustin rates, 3-gauge q)", estimator),
+        ("DelayObserver cycle (correct + land + commit, delay 1 ms)", observer),
+    ]
+
+
 def best_times(
     items: list[tuple[str, Callable[[Measurement], list[float]]]],
+    repeat: int = REPEAT,
 ) -> dict[str, tuple[float, float]]:
     """(best, median) time per call [µs] over all chunks of every item, the repeats
     interleaved so that a busy spell of the machine hits all items alike. The best chunk is
@@ -83,7 +117,7 @@ def best_times(
     m = _measurement()
     for _, run in items:  # warm-up
         run(m)
-    for _ in range(REPEAT):
+    for _ in range(repeat):
         for label, run in items:
             chunks[label].extend(run(m))
     return {k: (float(np.min(v)), float(np.median(v))) for k, v in chunks.items()}
@@ -96,7 +130,9 @@ def bare(m: Measurement, r: RefSample) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--write", action="store_true", help="update bench/RESULTS.md")
+    ap.add_argument("--repeat", type=int, default=REPEAT, help="interleaved repeats")
     args = ap.parse_args()
+    repeat = max(1, args.repeat)
     model = FlexLinkModel(n_modes=3)
     items: list[tuple[str, Callable[[Measurement], list[float]]]] = [
         ("bare Python call f(m, r) (baseline)", lambda m: _time_update(bare, m))
@@ -105,10 +141,17 @@ def main() -> None:
     variants += [
         ("open_loop", {"profile": "multisine"}),
         ("strain_feedback", {"variant": "paper_integral"}),
+        ("strain_feedback", {"estimate": "filtered"}),
+        ("strain_feedback", {"delay_s": 0.001}),
+        ("passivity_pid", {"estimate": "filtered"}),
+        ("passivity_pid", {"delay_s": 0.001}),
         ("lqr", {"q_integral": 20.0}),
+        ("lqr", {"delay_s": 0.002}),
     ]
     for name, gains in variants:
-        ctrl = make_controller(name, model=model, dt=DT, **gains)
+        g = dict(gains)
+        delay = g.pop("delay_s", 0.0)
+        ctrl = make_controller(name, model=model, dt=DT, delay_s=delay, **g)
         label = name + (
             " (" + ", ".join(f"{k}={v}" for k, v in gains.items()) + ")" if gains else ""
         )
@@ -117,11 +160,13 @@ def main() -> None:
         ("Step.evaluate", Step(1.57)),
         ("Sine.evaluate", Sine(0.2617, 0.318)),
         ("Trapezoid.evaluate", Trapezoid(1.57, 2.0, 10.0)),
-        ("ZVD-shaped Step.evaluate", shaper_from_model(model, "zvd").apply(Step(1.57))),
+        ("ZVD-shaped Step.evaluate", Shaped(Step(1.57), shaper_from_model(model, "zvd"))),
     ]
     for label, r in refs:
         items.append((label, lambda m, f=r.evaluate: _time_evaluate(f, m)))
-    best = best_times(items)
+    for label, fn in _time_estimators(model):
+        items.append((label, lambda m, f=fn: _time_update(f, m)))
+    best = best_times(items, repeat)
     rows = list(best.items())
     base = rows[0][1][0]
     jpd = best["joint_pd"][0]
@@ -132,8 +177,25 @@ def main() -> None:
     for label, (us, med) in rows:
         lines.append(f"| {label} | {us:.2f} | {med:.2f} | {us / base:.1f} | {us / jpd:.2f} |")
     table = "\n".join(lines)
+    obs_ratio = (
+        best["DelayObserver cycle (correct + land + commit, delay 1 ms)"][0]
+        / (best["Estimator.update (loop estimator: Tustin rates, 3-gauge q)"][0])
+    )
+    sf_ratio = best["strain_feedback"][0] / best["strain_feedback (estimate=filtered)"][0]
+    truth = FlexLinkModel(n_modes=5)
+    ctrl = make_controller("strain_feedback", model=model, dt=DT, delay_s=1e-3)
+    t0 = time.perf_counter()
+    for _ in range(3):
+        margins(truth, ctrl, 1.0 / DT, 1e-3)
+    margins_ms = (time.perf_counter() - t0) / 3 * 1e3
+    table += (
+        f"\n\nDelay observer cycle / loop estimator update: {obs_ratio:.2f}×; strain feedback "
+        f"fed by the observer / by the filtered rate: {sf_ratio:.2f}×. "
+        f"controlcore.margins (5-mode rig, 1 ms, with its delay and gain scans; off the "
+        f"real-time path): {margins_ms:.0f} ms per call."
+    )
     header = (
-        f"Default gains, 3-mode rig, 1 kHz; {REPEAT} interleaved repeats of {N:,} calls, timed "
+        f"Default gains, 3-mode rig, 1 kHz; {repeat} interleaved repeats of {N:,} calls, timed "
         f"in chunks of {CHUNK}, loop overhead included. Python {platform.python_version()}, "
         f"numpy {np.__version__}, {platform.machine()}, {time.strftime('%Y-%m-%d')}. "
         "At 1 kHz the cycle budget is 1000 µs. Ratios use the best chunk (a quiet core); the "
