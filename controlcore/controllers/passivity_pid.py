@@ -46,6 +46,18 @@ take a 1.57 rad step to within 2 % in 0.80 s (rise 0.46 s, overshoot 1.4 %) with
 deflection and 2.8 N·m peak torque. The integrator is slow (ki/kp = 0.04 1/s): the 1.4 %
 overshoot it leaves decays over tens of seconds, inside the 2 % band.
 
+What ȳ is built from (``estimate``): ``"observer"`` (default) takes θ, q and their rates from
+the delay observer (``observer.DelayObserver``: Kalman filter on encoder and gauges, predicted
+over the rig's transport delay to the instant the torque lands) and realises the compensator as
+Kx·ωf/(s + ωf) on the observer's dȳ/dt (the same transfer as Kx·s/(s/ωf+1) on ȳ, without
+differencing the filter's corrections). ``"filtered"`` (preset ``"paper"``) is the paper's loop
+on the encoder and the 3-gauge q̂: unstable from ≈ 0.62 ms of delay, and 0.22 N·m rms of
+quantisation chatter at rest. Measured on the sim rig (5 modes, 4096 counts, 5 mV rms gauge
+noise), 1.57 rad step, same gains: observer settles in 0.798 / 0.800 / 0.801 s at 0 / 1 / 2 ms,
+0.010 N·m rms after 3 s, nothing saturated; delay margin 5.2 / 6.3 / 7.4 ms, gain margin
+1.6 / 1.6 / 1.5 (``controlcore.margins``). Integral, compensator and feed-forward use the
+measured interval between readings.
+
 Bumpless transfer: see :meth:`PassivityPID.bumpless_from` (filters primed on the measurement,
 the remaining difference a decaying transfer offset).
 """

@@ -24,9 +24,9 @@ What the law is fed (``estimate``):
 ``"observer"`` (default)
     θ, θ̇ and M₀ from a steady-state Kalman filter on the 3-mode sampled model fusing the
     encoder and the gauges (``observer.DelayObserver``), predicted over the rig's transport
-    delay ``delay_s`` to the instant this cycle's torque lands. Design torque noise 0.02 N·m:
-    slow enough that encoder quantisation barely reaches the torque, fast enough to follow a
-    step.
+    delay ``delay_s`` to the instant this cycle's torque lands. Design torque noise 0.005 N·m:
+    slow enough that encoder quantisation and modes 4–5 barely reach the torque (the widest
+    delay and gain margins of the values tried: 0.005, 0.02, 0.05, 0.2).
 ``"filtered"`` (preset ``"paper"``)
     the estimator's Tustin derivative of the encoder (300 rad/s) and its 3-gauge M̂₀: the
     paper's loop. It needs a delay-free rig: unstable from about 0.3 ms of transport delay
@@ -40,13 +40,13 @@ Fig. 11 in SI). Measured on the sim rig (5-mode plant, 4096-count encoder, 5 mV 
 =========== ========== ====================== ===================================
 estimate    delay      settling               torque rms after 3 s / saturated
 =========== ========== ====================== ===================================
-observer    0, 1, 2 ms 1.02 s (all three)     0.024 N·m / none
+observer    0, 1, 2 ms 1.016 / 1.017 / 1.018 s 0.016 N·m / none
 filtered    0 ms       1.04 s                 0.26 N·m / none
-filtered    1 ms       limit cycle            4.2 N·m / 54 % of samples
+filtered    1 ms       limit cycle            4.2 N·m / 54 % (the supervisor faults it)
 =========== ========== ====================== ===================================
 
 Margins (``controlcore.margins``, designed for the rig's delay d): observer tolerates up to
-4.6 / 5.7 / 6.8 ms total delay for d = 0 / 1 / 2 ms, gain margin 2.4 / 2.2 / 2.1; filtered
+4.8 / 5.8 / 6.9 ms total delay for d = 0 / 1 / 2 ms, gain margin 2.6 / 2.5 / 2.4; filtered
 tolerates 0.31 ms.
 """
 
