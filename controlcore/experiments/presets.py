@@ -113,6 +113,9 @@ SPECS: dict[str, ExperimentSpec] = {
         {"kind": "step", "amplitude": SERVO_STEP},
         10.0,
         params={"hub_inertia": SERVO_HUB_INERTIA, "name": "servo-held hub (Fig. 7/8)"},
+        # The paper's position servo is the drive's own local loop, not one through our DAQ
+        # path: no transport delay (its 27 N·m/rad, lightly damped, would ring out at 1 ms).
+        actuator={"delay_s": 0.0},
     ),
     "hub_free_pulse": _spec(
         {"name": "open_loop", "gains": {"profile": "pulse", "amplitude": 0.5}},
