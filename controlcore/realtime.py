@@ -8,7 +8,8 @@
   loop spins.
 - ``keep_caller_off(cpu)``: pin the calling thread (and the threads it starts later, such as
   uvicorn's and viser's) to the other CPUs.
-- ``setup_loop_process(cpu)``: in the loop's process — affinity, priority, switch interval.
+- ``setup_loop_process(cpu)``: in the loop's process — affinity, priority, switch interval;
+  ``setup_loop_thread(s)``: the switch interval for a loop thread inside a server.
 - ``freeze_heap()``: after start-up, move every object out of the collector's sight.
 """
 
@@ -32,6 +33,7 @@ __all__ = [
     "freeze_heap",
     "keep_caller_off",
     "setup_loop_process",
+    "setup_loop_thread",
 ]
 
 #: The loop process's interpreter switch interval [s]: a command thread that computes holds
@@ -68,9 +70,13 @@ def _allowed_cpus() -> list[int]:
     return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
 
 
+#: The process's CPUs at start-up, before ``keep_caller_off`` narrowed any thread's set.
+_PROCESS_CPUS = _allowed_cpus()
+
+
 def claim_cpu(directory: Path | None = None, cpus: list[int] | None = None) -> CpuClaim:
     """Hold the highest allowed CPU but the first that no other loop holds."""
-    cpus = sorted(cpus) if cpus is not None else _allowed_cpus()
+    cpus = sorted(cpus) if cpus is not None else _PROCESS_CPUS
     if len(cpus) < 2:
         return CpuClaim(None, f"{len(cpus)} CPU available: the loop shares it, unpinned")
     directory = directory or cpu_lock_dir()
@@ -135,6 +141,12 @@ def setup_loop_process(cpu: int | None) -> None:
         except OSError:
             pass  # not root: the loop still runs, only less protected
     sys.setswitchinterval(SWITCH_INTERVAL_S)
+
+
+def setup_loop_thread(switch_interval_s: float) -> None:
+    """For a loop thread inside a server process: Python's default 5 ms switch interval would
+    let any busy thread delay a cycle by 5 ms."""
+    sys.setswitchinterval(switch_interval_s)
 
 
 def freeze_heap() -> None:

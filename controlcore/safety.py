@@ -109,8 +109,9 @@ class OscillationDetector:
       of the window and the applied torque reversed sign at least 2·f_min·window times
       (a healthy large step saturates with one sign, then reverses once or twice);
     - chatter: the applied torque through a 2nd-order Butterworth high-pass at
-      ``chatter_band_hz`` has an rms above ``chatter_rms_nm`` over the window, while the
-      reference has not moved for the whole window.
+      ``chatter_band_hz`` has an rms above ``chatter_rms_nm`` in each half of the window
+      (sustained: one abrupt reversal puts its energy in a few ms), while the reference has
+      not moved for the whole window.
 
     The dominant frequency in the reason comes from an FFT of the window, computed only when
     tripping.
@@ -122,7 +123,8 @@ class OscillationDetector:
         self.cap = limits.torque_limit_nm
         self.sat_limit = limits.oscillation_saturated_fraction * self.n
         self.min_reversals = 2.0 * limits.oscillation_min_hz * self.n * self.dt
-        self.chatter_sq_limit = limits.chatter_rms_nm**2 * self.n
+        self.half = self.n // 2
+        self.chatter_sq_limit = limits.chatter_rms_nm**2 * self.half  # per half window
         self.band_hz = limits.chatter_band_hz
         # Butterworth high-pass by the bilinear transform, pre-warped to the corner.
         nyquist = 0.5 / self.dt
@@ -139,7 +141,8 @@ class OscillationDetector:
         self._sat = [0] * n
         self._rev = [0] * n
         self._k = 0  # samples seen since reset
-        self._sum_sq = 0.0
+        self._sum_sq = 0.0  # over the window
+        self._recent_sq = 0.0  # over its newest half
         self._n_sat = 0
         self._n_rev = 0
         self._x1 = self._x2 = self._y1 = self._y2 = 0.0
@@ -156,6 +159,7 @@ class OscillationDetector:
         self._x2, self._x1, self._y2, self._y1 = self._x1, applied, self._y1, y
         sq = y * y
         self._sum_sq += sq - self._hp_sq[i]
+        self._recent_sq += sq - self._hp_sq[i - self.half]  # leaves the newest half
         self._hp_sq[i] = sq
         sat = 1 if abs(wanted) >= self.cap else 0
         self._n_sat += sat - self._sat[i]
@@ -171,8 +175,9 @@ class OscillationDetector:
         self._still = self._still + 1 if (ref.value == self._last_ref and ref.rate == 0) else 0
         self._last_ref = ref.value
         self._k += 1
-        if i == self.n - 1:
-            self._sum_sq = math.fsum(self._hp_sq)  # no drift in the running sum
+        if i == self.n - 1:  # no drift in the running sums
+            self._sum_sq = math.fsum(self._hp_sq)
+            self._recent_sq = math.fsum(self._hp_sq[self.n - self.half :])
         if self._k < self.n:
             return ""
         if self._n_sat > self.sat_limit and self._n_rev >= self.min_reversals:
@@ -182,7 +187,8 @@ class OscillationDetector:
                 f"sustained oscillation: torque {rms:.2f} N·m rms at {hz:.0f} Hz, saturated "
                 f"{share:.0f} % of the last {self.n * self.dt * 1e3:.0f} ms"
             )
-        if self._still >= self.n and self._sum_sq > self.chatter_sq_limit:
+        older_sq = self._sum_sq - self._recent_sq
+        if self._still >= self.n and min(self._recent_sq, older_sq) > self.chatter_sq_limit:
             _, hz = self._rms_and_frequency()
             band_rms = math.sqrt(self._sum_sq / self.n)
             return (

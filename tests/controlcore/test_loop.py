@@ -319,3 +319,225 @@ def test_process_status_is_current_after_every_command_and_timing_is_shared() ->
         assert proc.status().timing["exec_time_p99_s"] > 0.0
     finally:
         proc.shutdown()
+
+
+def test_every_published_row_is_final() -> None:
+    """A reader may read up to ring.seq: the newest row already carries its exec_time (the
+    old loop patched it in after publishing, so the newest row read 0)."""
+    loop = ControlLoop(SimRig(clock="realtime"), rate_hz=1000.0, limits=LENIENT)
+    ex = loop.schema.index["exec_time"]
+    loop.start()
+    try:
+        seq, newest = 0, []
+        while len(newest) < 200:
+            rows, seq = loop.ring.read_since(seq)
+            if len(rows):
+                assert np.all(rows[:, ex] > 0.0)
+                newest.append(rows[-1, ex])
+    finally:
+        loop.shutdown()
+    # Virtual time: t is k·dt (summed per cycle: rounding only) in the schema's "t" column.
+    v = _virtual_loop()
+    v.run_for(0.05)
+    c = _columns(v)
+    assert np.allclose(c["t"], np.arange(50) * 1e-3, rtol=0, atol=1e-15) and np.all(c["exec_time"] > 0)
+
+
+def test_controllers_are_built_with_the_rigs_transport_delay() -> None:
+    from controlcore.simrig import ActuatorOptions
+
+    loop = ControlLoop(
+        SimRig(clock="virtual", actuator=ActuatorOptions(delay_s=1.5e-3)), virtual_time=True
+    )
+    assert loop.delay_s == 1.5e-3 and loop.controller.delay_s == 1.5e-3
+    loop.set_controller("lqr", {})
+    assert loop.controller.delay_s == 1.5e-3
+    loop.replace_backend(functools.partial(SimRig, clock="virtual"))  # a rig with no delay
+    assert loop.delay_s == 0.0 and loop.controller.delay_s == 0.0
+    assert loop.status().controller["name"] == "lqr"
+
+
+def test_replace_backend_takes_a_factory_and_is_refused_while_running() -> None:
+    import dataclasses
+
+    from controlcore.params import FlexLinkParams
+
+    paper = FlexLinkParams.paper()
+    stiff = dataclasses.replace(paper, beam_thickness=2 * paper.beam_thickness)
+    loop = _virtual_loop()
+    built: list[SimRig] = []
+
+    def factory() -> SimRig:
+        built.append(SimRig(stiff, clock="virtual"))
+        return built[-1]
+
+    loop.replace_backend(factory)
+    assert loop.backend is built[0] and loop.model.params == stiff
+    loop.run()
+    with pytest.raises(LoopCommandError, match="while running") as e:
+        loop.replace_backend(factory)
+    assert e.value.code == "conflict" and len(built) == 1  # refused before building
+
+
+class BlockingRig(SimRig):
+    """The real-time sim rig whose read blocks once, for ``block_s``, at read ``at``."""
+
+    def __init__(self, *, at: int, block_s: float) -> None:
+        super().__init__(clock="realtime")
+        self.at, self.block_s = at, block_s
+        self.reads = 0
+        self.unblocked_at: float | None = None
+        self.writes_after_block = 0
+
+    def _do_read(self) -> Reading:
+        self.reads += 1
+        if self.reads == self.at:
+            threading.Event().wait(self.block_s)  # the fault: a read that hangs
+            self.unblocked_at = time.monotonic()
+        return super()._do_read()
+
+    def _do_write(self, torque_nm: float) -> None:
+        if self.unblocked_at is not None:
+            self.writes_after_block += 1
+        super()._do_write(torque_nm)
+
+
+def _stalled_ms(reason: str) -> int:
+    import re
+
+    found = re.fullmatch(r"loop stalled (\d+) ms", reason)
+    assert found, reason
+    return int(found.group(1))
+
+
+def test_a_blocking_read_faults_as_a_stall_before_any_torque() -> None:
+    # 0.15 s: far above what this loaded machine's scheduler does to a thread (tens of ms),
+    # far below the injected 0.5 s.
+    limits = SafetyLimits(
+        max_consecutive_overruns=10**6, max_overruns_per_second=10**6, max_stall_s=0.15
+    )
+    rig = BlockingRig(at=300, block_s=0.5)
+    loop = ControlLoop(rig, rate_hz=1000.0, limits=limits)
+    loop.start()
+    try:
+        loop.set_controller("joint_pd", {"kp": 1.0, "kd": 0.6})
+        loop.set_reference({"kind": "step", "amplitude": 0.3})
+        loop.run()
+        deadline = time.monotonic() + 20.0
+        while loop.mode is Mode.RUNNING:
+            assert time.monotonic() < deadline
+        st = loop.status()
+        assert st.mode == "FAULT"
+        assert 500 <= _stalled_ms(st.reason) < 2000
+        assert rig.writes_after_block == 0  # the stalled cycle wrote nothing: zero torque
+        assert loop.backend.state is BackendState.INACTIVE  # amplifier disabled
+    finally:
+        loop.shutdown()
+
+
+def test_sigstop_of_the_loop_process_faults_naming_the_stall() -> None:
+    import os
+    import signal
+
+    limits = SafetyLimits(
+        max_consecutive_overruns=10**6, max_overruns_per_second=10**6, max_stall_s=0.15
+    )
+    proc = LoopProcess(
+        functools.partial(SimRig, clock="realtime"), rate_hz=1000.0, spin_s=0.0, limits=limits
+    )
+    ix = proc.schema.index
+    try:
+        proc.set_controller("joint_pd", {"kp": 1.0, "kd": 0.6})
+        proc.set_reference({"kind": "sine", "amplitude": 0.3, "frequency_hz": 0.5})
+        proc.run()
+        seq = 0
+        while True:  # wait for torque on the rig
+            rows, seq = proc.ring.read_since(seq)
+            if len(rows) and (rows[:, ix["torque"]] != 0).any():
+                break
+        os.kill(proc.pid, signal.SIGSTOP)
+        try:
+            threading.Event().wait(1.0)  # the fault: the process stopped for 1 s
+        finally:
+            os.kill(proc.pid, signal.SIGCONT)
+        deadline = time.monotonic() + 20.0
+        while proc.status().mode == "RUNNING":
+            assert time.monotonic() < deadline
+        st = proc.status()
+        assert st.mode == "FAULT" and st.alive
+        assert 1000 <= _stalled_ms(st.reason) < 5000
+        rows, _ = proc.ring.read_since(seq)
+        late = np.nonzero((rows[:, ix["period_error"]] > 0.9) | (rows[:, ix["exec_time"]] > 0.9))
+        k = int(late[0][0])
+        # The row of the stalled cycle and every later one: no torque, FAULT. (Had the stop
+        # landed between its check and its write, that one row could carry the old torque.)
+        after = rows[k + 1 :]
+        assert len(after) > 0 and np.all(after[:, ix["torque"]] == 0.0)
+        assert np.all(after[:, ix["mode"]] == Mode.FAULT)
+    finally:
+        proc.shutdown()
+
+
+def test_a_dead_process_keeps_the_status_shape_and_reset_restores_what_was_live() -> None:
+    import os
+    import signal
+
+    proc = LoopProcess(
+        functools.partial(SimRig, clock="realtime"), rate_hz=1000.0, spin_s=0.0, limits=LENIENT
+    )
+    try:
+        proc.set_controller("joint_pd", {"kp": 1.3, "kd": 0.5})
+        proc.set_reference({"kind": "step", "amplitude": 0.4})
+        alive = proc.status()
+        assert alive.alive and alive.mode == "IDLE"
+        seq_before = proc.ring.seq
+        os.kill(proc.pid, signal.SIGKILL)
+        proc._proc.join(5.0)  # reap it: the point is what status says afterwards
+        dead = proc.status()
+        assert list(dead.to_dict()) == list(alive.to_dict())
+        assert not dead.alive and dead.mode == "FAULT" and "SIGKILL" in dead.reason
+        assert dead.controller == alive.controller and dead.backend == alive.backend
+        last = proc.ring.latest()
+        assert proc.ring.seq > seq_before and last[proc.schema.index["mode"]] == Mode.FAULT
+        assert last[proc.schema.index["torque"]] == 0.0
+        with pytest.raises(LoopCommandError, match="SIGKILL") as e:
+            proc.set_gains({"kp": 2.0})
+        assert e.value.code == "conflict"
+        assert proc.reset()["restarted"] is True
+        back = proc.status()
+        assert back.alive and back.mode == "IDLE"
+        assert back.controller == {"name": "joint_pd", "gains": {"kp": 1.3, "kd": 0.5}}
+        assert back.reference["kind"] == "step" and back.reference["amplitude"] == 0.4
+    finally:
+        proc.shutdown()
+
+
+def test_process_validates_and_designs_in_the_parent() -> None:
+    """A bad gain is refused without the child (stopped here), a design ships to it."""
+    import os
+    import signal
+
+    proc = LoopProcess(
+        functools.partial(SimRig, clock="realtime"), rate_hz=1000.0, spin_s=0.0, limits=LENIENT
+    )
+    try:
+        os.kill(proc.pid, signal.SIGSTOP)
+        try:
+            with pytest.raises(LoopCommandError) as e:
+                proc.set_controller("lqr", {"q_theta": -1.0})
+            assert e.value.field == "gains.q_theta"
+            with pytest.raises(LoopCommandError) as e:
+                proc.set_gains({"kd": -3.0})
+            assert e.value.field == "gains.kd"
+        finally:
+            os.kill(proc.pid, signal.SIGCONT)
+        assert proc.set_controller("lqr", {"q_theta": 20.0})["gains"]["q_theta"] == 20.0
+        assert proc.set_gains({"r": 2.0})["gains"]["r"] == 2.0
+        st = proc.status()
+        assert st.controller["name"] == "lqr" and st.controller["gains"]["q_theta"] == 20.0
+        proc.run(duration_s=0.3)
+        while proc.status().mode == "RUNNING":
+            pass
+        assert proc.status().reason == "run complete"
+    finally:
+        proc.shutdown()
