@@ -22,10 +22,13 @@ acceleration-limited), :class:`Sine`, :class:`Square`, :class:`Chirp` (linear sw
 an input shaper, see :mod:`controlcore.shaping`).
 
 For the API and the web form, :data:`ReferenceSpec` is a pydantic discriminated union on
-``kind``; :func:`make_reference` turns a spec (or a plain dict) into a reference. Every spec has
-a ``shaper`` field (``"none"``, ``"zv"``, ``"zvd"``) that wraps the reference in an input shaper
-designed from the model's first system mode, or from ``shaper_frequency_hz`` and
-``shaper_damping`` when given (e.g. the closed-loop mode of a stiff hub servo).
+``kind`` (the kinds: :data:`REFERENCE_KINDS`, the one list); each spec's ``.build()`` makes its
+reference, :func:`parse_reference_spec` validates a plain dict and :func:`make_reference` does
+both. Every spec has a ``shaper`` field (``controlcore.shaping.ShaperKind``: ``"none"``,
+``"zv"``, ``"zvd"``) that wraps the reference in an input shaper designed on the closed loop's
+first flexible mode when ``build`` is given the controller, else on the model's first system
+mode, or from ``shaper_frequency_hz`` and ``shaper_damping`` when given. This module imports
+``controlcore.shaping``, never the other way round.
 """
 
 from __future__ import annotations
