@@ -340,7 +340,8 @@ def test_every_published_row_is_final() -> None:
     v = _virtual_loop()
     v.run_for(0.05)
     c = _columns(v)
-    assert np.allclose(c["t"], np.arange(50) * 1e-3, rtol=0, atol=1e-15) and np.all(c["exec_time"] > 0)
+    assert np.allclose(c["t"], np.arange(50) * 1e-3, rtol=0, atol=1e-15)
+    assert np.all(c["exec_time"] > 0)
 
 
 def test_controllers_are_built_with_the_rigs_transport_delay() -> None:
