@@ -140,17 +140,26 @@ class RunResult:
         meta: dict[str, Any] | None = None,
         metrics: bool = True,
     ) -> RunResult:
-        """A result from recorded rows (columns per the schema, or named as in a CSV header).
+        """A result from recorded rows (columns per the schema, or named as in a CSV header,
+        ``"hub_angle"`` or ``"hub_angle [rad]"``).
 
-        ``t`` becomes time from the first row. Names not in a default ``SampleSchema`` get
-        unit "" and kind "measured". ``metrics=True`` computes ``run_metrics``.
+        ``t`` becomes time from the first row. Names not in a default ``SampleSchema`` get the
+        header's unit (else "") and kind "measured". ``metrics=True`` computes
+        ``run_metrics``.
         """
         data = np.asarray(rows, dtype=float)
+        units: dict[str, str] = {}
         if isinstance(schema_or_names, SampleSchema):
             names: Sequence[str] = schema_or_names.names
             known = {c.name: c for c in schema_or_names.columns}
         else:
-            names = list(schema_or_names)
+            # A recording's CSV header may carry units: "hub_angle [rad]".
+            header = [str(n) for n in schema_or_names]
+            names = [n.split(" [", 1)[0].strip() for n in header]
+            units = {
+                n: h.split(" [", 1)[1].rstrip("]") for n, h in zip(names, header, strict=True)
+                if " [" in h
+            }  # fmt: skip
             fallback = SampleSchema(
                 sum(n.startswith("strain_") for n in names), sum(n.startswith("q_") for n in names)
             )
@@ -163,7 +172,7 @@ class RunResult:
         t_col = data[:, index["t"]]
         t = t_col - t_col[0] if t_col.size else t_col.copy()
         signals = {n: data[:, k].copy() for n, k in index.items() if n != "t"}
-        info = {n: known.get(n) or Signal(n, "", "measured", n) for n in signals}
+        info = {n: known.get(n) or Signal(n, units.get(n, ""), "measured", n) for n in signals}
         result = cls(
             t=t,
             signals=signals,

@@ -95,6 +95,11 @@ def test_from_rows_rebuilds_a_recorded_run(both_engines) -> None:
     for key in ("settling_time", "rise_time", "overshoot", "final_value"):
         assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-9), key
     assert "true_hub_angle" not in rec and "step_true_tip_angle" not in rec.metrics
+    # a CSV header with units names the same columns
+    header = [f"{n} [{schema.unit(n)}]" for n in schema.names] + ["extra [V]"]
+    csv_rec = RunResult.from_rows(header, np.column_stack([rows, rows[:, 1]]), reference=STEP)
+    assert csv_rec.metrics == rec.metrics
+    assert csv_rec.info["extra"].unit == "V" and csv_rec.info["hub_angle"].kind == "measured"
 
 
 def test_run_metrics_honour_offset_and_start() -> None:
