@@ -274,13 +274,18 @@ def _run_loop(s: ExperimentSpec, progress: Callable[[float], None] | None) -> Ru
         loop.shutdown()
     result = RunResult.from_rows(schema, rows, metrics=False)
     t_rows = rows[:, schema.index["t"]]
+    # The rig logged its true state at every read: match each row to the read of its cycle
+    # by time (loop time and plant time both count whole periods from 0).
     log = rig.truth_log()
     k = np.searchsorted(log[:, 0], t_rows - 0.5 / s.rate_hz)
-    if log.shape[0] and np.all(k < log.shape[0]):
-        if np.allclose(log[k, 0], t_rows, rtol=0.0, atol=0.25 / s.rate_hz):
-            truth, info = _truth(rig.model, log[k, 2:])
-            result.signals.update(truth)
-            result.info.update(info)
+    k_ok = np.minimum(k, max(log.shape[0] - 1, 0))
+    if t_rows.size and not (
+        log.shape[0] and np.allclose(log[k_ok, 0], t_rows, rtol=0.0, atol=0.25 / s.rate_hz)
+    ):
+        raise RuntimeError("the sim rig's truth log does not line up with the loop's rows")
+    truth, info = _truth(rig.model, log[k_ok, 2:] if t_rows.size else log[:0, 2:])
+    result.signals.update(truth)
+    result.info.update(info)
     result.transitions = list(status.transitions)
     result.events = [
         {"t": 0.0, "event": "run", "duration_s": s.duration_s},
