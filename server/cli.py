@@ -4,7 +4,8 @@
     flexlab simulate    one experiment offline (a preset or a JSON spec) → metrics, CSV, PNG
     flexlab reproduce   rerun the paper's Figs. 7–11 on the simulated rig
     flexlab emulator    the serial device emulator on a pseudo-terminal
-    flexlab export      a recorded run → CSV
+    flexlab export      a recorded run → CSV, MCAP or MAT
+    flexlab plot        recorded runs → PNG
 
 Exit codes: 0 success, 1 the experiment ran but failed its purpose (e.g. a FAULT), 2 bad
 usage or input, 3 a runtime failure (port busy, device missing).
@@ -14,43 +15,26 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 from typing import Any
 
-__all__ = ["main", "SIM_PRESETS"]
+__all__ = ["main", "SIM_PRESET_NAMES", "load_spec"]
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_RUNTIME = 0, 1, 2, 3
 
-#: Offline experiments `flexlab simulate --preset NAME` knows, with SI gains (PHYSICS.md §5–6).
-SIM_PRESETS: dict[str, dict[str, Any]] = {
-    "strain_feedback_step": {
-        "controller": {"name": "strain_feedback", "gains": {"kp": 3.0, "kv": 1.2, "g": 1.0}},
-        "reference": {"kind": "step", "amplitude": 1.57},
-        "duration_s": 3.0,
-    },
-    "joint_pd_step": {
-        "controller": {"name": "joint_pd", "gains": {}},
-        "reference": {"kind": "step", "amplitude": 1.57},
-        "duration_s": 3.0,
-    },
-    "passivity_pid_step": {
-        "controller": {"name": "passivity_pid", "gains": {}},
-        "reference": {"kind": "step", "amplitude": 1.57},
-        "duration_s": 4.0,
-    },
-    "passivity_pid_sine": {
-        "controller": {"name": "passivity_pid", "gains": {}},
-        "reference": {"kind": "sine", "amplitude": 0.2617, "frequency_hz": 0.318},
-        "duration_s": 10.0,
-    },
-    "lqr_step": {
-        "controller": {"name": "lqr", "gains": {}},
-        "reference": {"kind": "step", "amplitude": 1.57},
-        "duration_s": 3.0,
-    },
-}
+#: Offline experiments ``flexlab simulate --preset NAME`` knows: the experiments behind the
+#: paper presets (``controlcore.experiments.SPECS``), as ExperimentSpec JSON.
+SIM_PRESET_NAMES = (
+    "strain_feedback_step", "joint_pd_step", "passivity_pid_step", "passivity_pid_sine",
+    "lqr_step",
+)  # fmt: skip
+
+
+def _sim_presets() -> dict[str, dict[str, Any]]:
+    from controlcore.experiments import SPECS
+
+    return {n: SPECS[n].model_dump(mode="json") for n in SIM_PRESET_NAMES if n in SPECS}
 
 
 def _die(message: str, code: int = EXIT_USAGE) -> int:
@@ -91,172 +75,119 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 
 # --- simulate ----------------------------------------------------------------------------
-def _load_spec(args: argparse.Namespace) -> dict[str, Any]:
-    if args.spec:
-        text = Path(args.spec).read_text() if args.spec != "-" else sys.stdin.read()
-        spec = json.loads(text)
-        if not isinstance(spec, dict):
-            raise ValueError("the experiment spec must be a JSON object")
-        return spec
-    return json.loads(json.dumps(SIM_PRESETS[args.preset]))
+def load_spec(args: argparse.Namespace) -> Any:
+    """The ExperimentSpec of ``--preset`` or of ``--spec`` (a ``POST /api/simulate`` body).
 
-
-def run_experiment(spec: dict[str, Any], *, progress: bool = False) -> dict[str, Any]:
-    """Run an experiment spec in virtual time on the sim rig, through the real control loop.
-
-    Spec keys: controller {name, gains}, reference {kind, ...}, duration_s, and optionally
-    rate_hz, n_modes (plant), params (FlexLinkParams fields), actuator (backlash_rad, ...),
-    gauge_noise_v, seed. Returns {"samples": ndarray, "fields": names, "status": dict}.
+    Raises LabError (422 naming the field) or ValueError for a refused spec.
     """
-    from controlcore.loop import ControlLoop
-    from controlcore.params import FlexLinkParams
-    from hw.sim import ActuatorOptions, SimRig
+    from controlcore.experiment import ExperimentSpec
+    from controlcore.simrig import SimRigConfig
+    from server.schemas import SimulateRequest
+    from server.simulation import experiment_spec
 
-    known = {"controller", "reference", "duration_s", "rate_hz", "n_modes", "params", "actuator",
-             "gauge_noise_v", "seed", "name", "description"}  # fmt: skip
-    unknown = set(spec) - known
-    if unknown:
-        raise ValueError(f"unknown experiment field(s): {', '.join(sorted(unknown))}")
-    duration = float(spec.get("duration_s", 3.0))
-    if not (math.isfinite(duration) and 0 < duration <= 600):
-        raise ValueError("duration_s must be in (0, 600] s")
-    rate = float(spec.get("rate_hz", 1000.0))
-    params = FlexLinkParams.from_dict(spec.get("params", {}))
-    rig = SimRig(
-        params,
-        int(spec.get("n_modes", 5)),
-        dt=1.0 / rate,
-        clock="virtual",
-        actuator=ActuatorOptions(**spec.get("actuator", {})),
-        gauge_noise_v=float(spec.get("gauge_noise_v", 0.0)),
-        seed=spec.get("seed", 0),
+    if not args.spec:
+        return ExperimentSpec.model_validate(_sim_presets()[args.preset])
+    text = Path(args.spec).read_text() if args.spec != "-" else sys.stdin.read()
+    body = json.loads(text)
+    if not isinstance(body, dict):
+        raise ValueError("the experiment spec must be a JSON object (a POST /api/simulate body)")
+    request = SimulateRequest.model_validate(body).model_dump(exclude_none=True, mode="json")
+    # As the server does for a request: the paper rig (the server's default live rig), and
+    # the controller and reference the server starts with when the spec leaves them out.
+    return experiment_spec(
+        request,
+        rig=SimRigConfig(),
+        controller={"name": "joint_pd", "gains": {}},
+        reference={"kind": "step", "amplitude": 0.0},
+        rate_hz=1000.0,
     )
-    ring_s = duration + 2.0
-    ctrl = spec.get("controller", {"name": "joint_pd", "gains": {}})
-    loop = ControlLoop(rig, rate_hz=rate, virtual_time=True, ring_seconds=ring_s)
-    loop.set_controller(ctrl["name"], ctrl.get("gains", {}))
-    loop.set_reference(spec.get("reference", {"kind": "step", "amplitude": 0.0}))
-    loop.run(duration_s=duration)
-    chunk = 0.1
-    steps = int(math.ceil(duration / chunk))
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=steps, desc="simulating", unit="x0.1 s", leave=False, file=sys.stderr)
-    for _ in range(steps):
-        loop.run_for(chunk)
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
-    loop.run_for(2 * loop.dt)  # the cycle that sees the duration elapse ends the run
-    status = loop.status()
-    run = status["run"]
-    rows, _ = loop.ring.read_since(run["start_seq"])
-    end = run["end_seq"] if run["end_seq"] is not None else loop.ring.seq
-    rows = rows[: end - run["start_seq"]]
-    loop.shutdown()
-    return {"samples": rows, "fields": loop.layout.names, "status": status}
 
 
-def _metrics(result: dict[str, Any], spec: dict[str, Any]) -> dict[str, Any]:
+def _write_outputs(result: Any, summary: dict[str, Any], out: Path, stem: str) -> None:
+    """``<stem>.csv`` (header ``name [unit]``, t from 0), ``.json`` (the summary), ``.png``."""
     import numpy as np
 
-    rows, names = result["samples"], result["fields"]
-    col = {n: rows[:, i] for i, n in enumerate(names)}
-    out: dict[str, Any] = {
-        "mode_at_end": result["status"]["mode"],
-        "reason": result["status"]["reason"],
-        "samples": int(rows.shape[0]),
-        "peak_torque_nm": float(np.abs(col["torque"]).max()) if rows.size else 0.0,
-        "peak_tip_deflection_m": float(np.abs(col["tip_deflection"]).max()) if rows.size else 0.0,
-    }
-    try:
-        from controlcore import analysis
-
-        t = col["t"] - col["t"][0]
-        kind = spec.get("reference", {}).get("kind")
-        if kind == "step":
-            m = analysis.step_metrics(
-                t, col["tip_angle"], float(spec["reference"]["amplitude"]),
-                torque=col["torque"], tip_deflection=col["tip_deflection"],
-            )  # fmt: skip
-            out["step"] = m.to_dict()
-        elif kind in ("sine", "square", "chirp"):
-            out["tracking"] = analysis.tracking_error(
-                t, col["tip_angle"], col["reference"]
-            ).to_dict()
-    except Exception as exc:  # noqa: BLE001 - metrics are a bonus, the data are written anyway
-        out["metrics_error"] = f"{type(exc).__name__}: {exc}"
-    return out
-
-
-def _write_outputs(result: dict[str, Any], metrics: dict[str, Any], out: Path, stem: str) -> None:
-    import numpy as np
+    from server.plots import step_figure
 
     out.mkdir(parents=True, exist_ok=True)
-    rows, names = result["samples"], result["fields"]
-    np.savetxt(out / f"{stem}.csv", rows, delimiter=",", header=",".join(names), comments="")
-    (out / f"{stem}.json").write_text(json.dumps(metrics, indent=2))
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    col = {n: rows[:, i] for i, n in enumerate(names)}
-    t = col["t"] - col["t"][0] if rows.size else col["t"]
-    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    axes[0].plot(t, col["reference"], "b-", label="reference")
-    axes[0].plot(t, col["tip_angle"], "r-", label="tip angle (estimate)")
-    axes[0].plot(t, col["hub_angle"], "k:", label="hub angle")
-    axes[0].set_ylabel("rad")
-    axes[0].legend(loc="best")
-    axes[1].plot(t, 1e3 * col["tip_deflection"], "g-")
-    axes[1].set_ylabel("tip deflection [mm]")
-    axes[2].plot(t, col["torque"], "m-")
-    axes[2].set_ylabel("torque [N m]")
-    axes[2].set_xlabel("t [s]")
-    for ax in axes:
-        ax.grid(True, alpha=0.3)
-    fig.suptitle(stem)
-    fig.tight_layout()
-    fig.savefig(out / f"{stem}.png", dpi=110)
-    plt.close(fig)
+    names = ["t", *result.names]
+    units = ["s", *(result.info[n].unit for n in result.names)]
+    data = np.column_stack([result[n] for n in names]) if len(result) else np.empty((0, 1))
+    header = ",".join(f"{n} [{u}]" for n, u in zip(names, units, strict=True))
+    np.savetxt(out / f"{stem}.csv", data, delimiter=",", header=header, comments="", fmt="%r")
+    (out / f"{stem}.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if len(result) and "true_tip_angle" in result:
+        step_figure(result, stem).savefig(out / f"{stem}.png", dpi=110)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from controlcore.experiment import run_experiment
     from controlcore.loop import LoopCommandError
+    from server.errors import LabError
 
     try:
-        spec = _load_spec(args)
-        result = run_experiment(spec, progress=not args.quiet)
-    except (ValueError, TypeError, KeyError, LoopCommandError, OSError) as exc:
+        spec = load_spec(args)
+    except LabError as exc:
+        return _die(exc.message)
+    except ValidationError as exc:
+        from server.errors import field_of
+        from server.schemas import union_tags
+
+        first = exc.errors()[0]
+        return _die(f"{field_of(first, frozenset(union_tags()))}: {first['msg']}")
+    except (ValueError, OSError) as exc:
         return _die(str(exc))
-    metrics = _metrics(result, spec)
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=spec.duration_s,
+            desc="simulating",
+            leave=False,
+            file=sys.stderr,
+            bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s of virtual time",
+        )
+    try:
+        result = run_experiment(
+            spec, progress=(lambda f: bar.update(f * spec.duration_s - bar.n)) if bar else None
+        )
+    except LoopCommandError as exc:
+        return _die(exc.message)
+    except ValueError as exc:
+        return _die(str(exc))
+    finally:
+        if bar is not None:
+            bar.close()
+    summary = {
+        "mode_at_end": result.meta.get("mode"),
+        "reason": result.meta.get("reason"),
+        "metrics": result.metrics,
+    }
     stem = args.name or args.preset or Path(args.spec).stem
-    _write_outputs(result, metrics, Path(args.out), stem)
-    print(json.dumps(metrics, indent=2))
+    _write_outputs(result, summary, Path(args.out), stem)
+    print(json.dumps(summary, indent=2))
     print(f"wrote {Path(args.out) / stem}.{{csv,json,png}}", file=sys.stderr)
-    return EXIT_OK if metrics["mode_at_end"] == "IDLE" else EXIT_FAILED
+    return EXIT_OK if summary["mode_at_end"] == "IDLE" else EXIT_FAILED
 
 
 # --- reproduce ---------------------------------------------------------------------------
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    try:
-        from controlcore.experiments import PRESETS, run_preset
-    except ImportError as exc:
-        return _die(f"paper presets unavailable: {exc}", EXIT_RUNTIME)
+    from tqdm import tqdm
+
+    from controlcore.experiments import PRESETS
+    from server.plots import reproduce_preset
+
     names = args.only or list(PRESETS)
     unknown = [n for n in names if n not in PRESETS]
     if unknown:
         return _die(f"unknown preset(s) {unknown}; choose from {sorted(PRESETS)}")
-    from tqdm import tqdm
-
     out = Path(args.out)
     summary = {}
     for name in tqdm(names, desc="paper figures", unit="fig", disable=args.quiet, file=sys.stderr):
-        summary[name] = run_preset(name, out)
+        summary[name] = reproduce_preset(name, out)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     print(json.dumps(summary, indent=2, default=float))
     return EXIT_OK
@@ -264,28 +195,54 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 # --- emulator ----------------------------------------------------------------------------
 def _cmd_emulator(args: argparse.Namespace, rest: list[str]) -> int:
-    try:
-        from hw.emulator import main as emulator_main
-    except ImportError as exc:
-        return _die(f"emulator unavailable: {exc}", EXIT_RUNTIME)
+    from hw.emulator import main as emulator_main
+
     return int(emulator_main(rest) or 0)
 
 
-# --- export ------------------------------------------------------------------------------
+# --- export and plot ---------------------------------------------------------------------
+def _run_dirs(data_dir: str, run_ids: list[str]) -> list[Path]:
+    from server.recorder import RunNotFound
+    from server.run_data import run_dir
+
+    out = []
+    for rid in run_ids:
+        if not rid.isdigit():
+            raise ValueError(f"run id {rid!r} is not a number (as listed by GET /api/runs)")
+        try:
+            out.append(run_dir(Path(data_dir), int(rid)))
+        except RunNotFound:
+            raise ValueError(f"no recorded run {rid} under {data_dir}") from None
+    return out
+
+
 def _cmd_export(args: argparse.Namespace) -> int:
-    names = [str(args.run_id)]
-    if str(args.run_id).isdigit():
-        names.insert(0, f"run-{int(args.run_id):06d}")  # the recorder's folder naming
-    candidates = [Path(args.data_dir) / n / "samples.csv" for n in names]
-    source = next((p for p in candidates if p.exists()), None)
-    if source is None:
-        return _die(f"no recorded run {args.run_id!r} under {args.data_dir}", EXIT_USAGE)
-    data = source.read_bytes()
+    from server.exports import write_export
+
+    try:
+        (source,) = _run_dirs(args.data_dir, [str(args.run_id)])
+    except ValueError as exc:
+        return _die(str(exc))
     if args.out == "-":
-        sys.stdout.buffer.write(data)
-    else:
-        Path(args.out).write_bytes(data)
-        print(f"wrote {args.out} ({len(data)} bytes)", file=sys.stderr)
+        if args.format != "csv":
+            return _die("--out - (stdout) is for --format csv; name a file for mcap or mat")
+        sys.stdout.buffer.write((source / "samples.csv").read_bytes())
+        return EXIT_OK
+    written = write_export(source, args.format, Path(args.out))
+    for path in written:
+        print(f"wrote {path} ({path.stat().st_size} bytes)", file=sys.stderr)
+    return EXIT_OK
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from server.plots import write_plot
+
+    try:
+        dirs = _run_dirs(args.data_dir, [str(r) for r in args.run_ids])
+    except ValueError as exc:
+        return _die(str(exc))
+    path = write_plot(dirs, Path(args.out), align=args.align)
+    print(f"wrote {path}", file=sys.stderr)
     return EXIT_OK
 
 
@@ -309,8 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="run one experiment offline → metrics, CSV, PNG")
     g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--preset", choices=sorted(SIM_PRESETS), help="a built-in experiment")
-    g.add_argument("--spec", help="a JSON experiment spec file ('-' for stdin)")
+    g.add_argument("--preset", choices=sorted(SIM_PRESET_NAMES), help="a built-in experiment")
+    g.add_argument("--spec", help="a JSON file with a POST /api/simulate body ('-' for stdin)")
     p.add_argument("--out", default="out", help="output directory (default ./out)")
     p.add_argument("--name", help="file stem of the outputs")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -323,10 +280,17 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("emulator", help="the serial device emulator (see `flexlab emulator --help`)",
                    add_help=False)  # fmt: skip
 
-    p = sub.add_parser("export", help="a recorded run to CSV")
+    p = sub.add_parser("export", help="a recorded run to CSV, MCAP or MAT")
     p.add_argument("run_id", help="run id (as listed by GET /api/runs)")
+    p.add_argument("--format", choices=["csv", "mcap", "mat"], default="csv")
     p.add_argument("--data-dir", default="data/runs", help="the server's data directory")
-    p.add_argument("--out", default="-", help="output file ('-' for stdout)")
+    p.add_argument("--out", default="-", help="output file ('-' for stdout, csv only)")
+
+    p = sub.add_parser("plot", help="a recorded run's figure (several: overlaid) as PNG")
+    p.add_argument("run_ids", nargs="+", help="run ids (as listed by GET /api/runs)")
+    p.add_argument("--align", choices=["start", "step"], default="start")
+    p.add_argument("--data-dir", default="data/runs", help="the server's data directory")
+    p.add_argument("--out", default="runs.png", help="output PNG")
     return parser
 
 
@@ -340,6 +304,7 @@ def main(argv: list[str] | None = None) -> int:
         "simulate": _cmd_simulate,
         "reproduce": _cmd_reproduce,
         "export": _cmd_export,
+        "plot": _cmd_plot,
     }
     return handlers[args.command](args)
 

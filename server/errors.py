@@ -33,7 +33,13 @@ from controlcore.loop import LoopCommandError
 
 from .lease import LeaseError
 
-__all__ = ["LabError", "install_error_handlers", "BodyLimitMiddleware", "error_body"]
+__all__ = [
+    "LabError",
+    "install_error_handlers",
+    "BodyLimitMiddleware",
+    "error_body",
+    "field_of",
+]
 
 log = logging.getLogger("flexlab.server")
 
@@ -70,7 +76,7 @@ def error_body(
     return body
 
 
-def _field_of(err: dict[str, Any], union_tags: frozenset[str] = frozenset()) -> str:
+def field_of(err: dict[str, Any], union_tags: frozenset[str] = frozenset()) -> str:
     """The dotted field a validation error is about.
 
     ``("body", "gains", "kp")`` → ``"gains.kp"``; query/path parameters keep their name; the
@@ -118,7 +124,7 @@ def _validation_response(exc: RequestValidationError, union_tags: frozenset[str]
         loc = err.get("loc", ())
         errors.append(
             {
-                "field": _field_of(err, union_tags),
+                "field": field_of(err, union_tags),
                 "loc": [_plain(p) for p in loc],
                 "type": err.get("type", ""),
                 "msg": err.get("msg", ""),

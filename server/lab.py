@@ -28,6 +28,7 @@ from controlcore.controllers import gain_schemas
 from controlcore.loop import ControlLoop, LoopCommandError
 from controlcore.loop_process import LoopProcess
 from controlcore.safety import SafetyLimits
+from controlcore.simrig import SimRigConfig
 
 from . import viz
 from .config import Settings
@@ -68,7 +69,7 @@ class Lab:
             with children_ignore_sigint():
                 loop = self._make_loop()
         self.loop = loop
-        self.schema = loop.layout
+        self.schema = loop.schema
         self.fields = list(self.schema.names)
         self.status = Status(loop)
         try:
@@ -144,7 +145,7 @@ class Lab:
     # --- lifecycle -----------------------------------------------------------------------
     def start(self, *, scene: bool | None = None) -> None:
         """Start the control thread (thread runner), the pump and the 3D scene (if wanted)."""
-        if isinstance(self.loop, ControlLoop):
+        if isinstance(self.loop, ControlLoop):  # a thread of this process: start it here
             # Python's 5 ms switch interval would let any busy thread delay a cycle by 5 ms.
             sys.setswitchinterval(self.settings.switch_interval_s)
             self.loop.start()
@@ -336,21 +337,12 @@ class Lab:
         return {"mode": status["mode"], "reason": status["reason"]}
 
     def reset(self) -> dict[str, Any]:
-        """FAULT/ESTOP → IDLE; a dead loop is restarted with the controller, gains and
-        reference that were live."""
-        was_down = not self.status.alive
-        last = self.status.last_live
+        """FAULT/ESTOP → IDLE; a dead loop is restarted (with the controller, gains and
+        reference that were live: the loop handle re-applies them)."""
         self.status.changed()
-        self.loop.reset()
+        with children_ignore_sigint():
+            self.loop.reset()
         self.status.changed()
-        if was_down and self.status.alive:
-            ctrl = last["controller"]
-            if ctrl.get("name"):
-                self.loop.set_controller(ctrl["name"], ctrl.get("gains") or {})
-            if last["reference"]:
-                self.loop.set_reference(last["reference"])
-            self.status.changed()
-            log.info("control loop restarted with %s", ctrl.get("name"))
         status = self.status.get(fresh=True)
         return {"mode": status["mode"], "reason": status["reason"]}
 
@@ -365,10 +357,7 @@ class Lab:
             if self.status.get(fresh=True)["mode"] == "RUNNING":
                 raise LabError(409, "conflict", "stop the run before changing the model")
             config, factory = self.rig.updated(changes)
-            if isinstance(self.loop, ControlLoop):
-                self._command(self.loop.replace_backend, factory())
-            else:
-                self._command(self.loop.replace_backend, factory)
+            self._command(self.loop.replace_backend, factory)
             self.rig.sim_config = config
             if self.scene is not None:
                 try:
@@ -383,7 +372,7 @@ class Lab:
         job = self.sim.job(
             request,
             fields=self.fields,
-            sim_config=self.rig.experiment_config(request.get("model")).model_dump(mode="json"),
+            rig=self.rig.sim_config or SimRigConfig(),
             controller=live["controller"],
             reference=live["reference"],
         )

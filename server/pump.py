@@ -28,9 +28,9 @@ __all__ = ["Pump", "FINAL_LAG"]
 
 log = logging.getLogger("flexlab.pump")
 
-#: Rows behind the ring's write position that are final: 1 while the loop patches a cycle's
-#: exec_time into the row it already published (controlcore.loop), 0 once rows are final.
-FINAL_LAG = 1
+#: Rows behind the ring's write position that are not final yet: none, every published row
+#: is final (controlcore.loop times a cycle before publishing it).
+FINAL_LAG = 0
 
 
 class Pump:
@@ -103,14 +103,14 @@ class Pump:
         """One pump tick: notice a dead or restarted loop, stream, show, record."""
         with self._tick_lock:
             alive = self.status.alive
-            if not alive:
-                if self._was_alive:
-                    self._loop_went_down()
-                self._was_alive = False
+            if not alive and not self._was_alive:
                 return
-            if not self._was_alive:
+            if alive and not self._was_alive:
                 self.stream.reopen()
-            self._was_alive = True
+            if not alive:
+                # Asking the dead loop's status makes it publish its last row (FAULT, torque
+                # 0): streamed and recorded below like any other, then the clients are told.
+                self.status.get(fresh=True)
             ring = self.loop.ring
             if ring is not self._ring or ring.seq < self._seq:
                 self._ring = ring  # a new loop process: its ring starts again at 0
@@ -128,6 +128,9 @@ class Pump:
             if self.recording.recorder.active_id is not None:
                 with self.recording.lock:
                     self.recording.step(ring, final)
+            if not alive:
+                self._loop_went_down()
+            self._was_alive = alive
 
     def drain(self, timeout_s: float = 0.2) -> None:
         """Wait (bounded) for the loop's next rows, then record them (recording lock held)."""
@@ -141,10 +144,10 @@ class Pump:
         self.recording.step(self.loop.ring, self.final_seq())
 
     def _loop_went_down(self) -> None:
-        reason = self.status.get(fresh=True)["reason"]
+        reason = self.status.get()["reason"]
         log.error("the control loop is down: %s", reason)
         self.stream.close_all_threadsafe(1011, f"control loop down: {reason}"[:120])
-        with self.recording.lock:
+        with self.recording.lock:  # a run the FAULT row did not end (rows lost meanwhile)
             if self.recording.recorder.active_id is not None:
                 self.recording.close(None, reason, faulted=True)
 

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import re
 import shutil
@@ -45,6 +44,8 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
+
+from controlcore.analysis import json_ready as json_safe  # the one JSON sanitiser
 
 __all__ = [
     "RunRecorder",
@@ -94,22 +95,6 @@ class RunNotFound(KeyError):
 
 class RecordingFailed(OSError):
     """Writing the active run failed (disk full, read-only...); the recording has stopped."""
-
-
-def json_safe(value: Any) -> Any:
-    """A JSON-ready copy: numpy scalars made plain, non-finite floats → None."""
-    if isinstance(value, bool | int | str) or value is None:
-        return value
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
-        v = float(value)
-        return v if math.isfinite(v) else None
-    if isinstance(value, dict):
-        return {str(k): json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple | np.ndarray):
-        return [json_safe(v) for v in value]
-    return str(value)
 
 
 def load_csv(path: Path) -> tuple[list[str], np.ndarray]:

@@ -10,7 +10,8 @@ Owns the protocol around :class:`~server.recorder.RunRecorder`:
 - ``close`` closes it otherwise (superseded, shutdown, loop died, write failure), with the
   transitions, faults and timing of the run and ``faulted`` when it did not end cleanly.
 
-May import: server.recorder, server.metrics, server.status, server.errors, controlcore.safety.
+May import: server.recorder, server.status, server.errors, controlcore (analysis, experiment,
+safety).
 """
 
 from __future__ import annotations
@@ -22,14 +23,23 @@ from typing import Any
 
 import numpy as np
 
+from controlcore.analysis import run_metrics
+from controlcore.experiment import RunResult
 from controlcore.safety import Mode
 
 from .errors import LabError
-from .metrics import run_metrics
 from .recorder import ROW_BYTES_MAX, RecordingFailed, RunRecorder
 from .status import Status
 
 __all__ = ["Recording"]
+
+
+def recorded_metrics(
+    fields: list[str], rows: np.ndarray, reference: dict[str, Any]
+) -> dict[str, Any]:
+    """The metrics of a recorded run: ``controlcore.analysis.run_metrics``, as for any run."""
+    return run_metrics(RunResult.from_rows(fields, rows, reference=reference, metrics=False))
+
 
 #: The reason the loop gives when a run's duration elapsed.
 RUN_COMPLETE = "run complete"
@@ -182,7 +192,7 @@ class Recording:
                 "backend_error": status["backend_error"],
             },
             end_state=end_state,
-            metrics=run_metrics,
+            metrics=recorded_metrics,
         )
 
     def flush_previous(self) -> None:

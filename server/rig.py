@@ -25,12 +25,15 @@ from .errors import LabError
 __all__ = ["Rig", "rig_config_update"]
 
 
-def rig_config_update(config: SimRigConfig, changes: dict[str, Any]) -> SimRigConfig:
+def rig_config_update(
+    config: SimRigConfig, changes: dict[str, Any], *, field_prefix: str = ""
+) -> SimRigConfig:
     """``config`` with ``changes`` (ModelUpdate fields) applied; 422 naming the field."""
     try:
         return config.updated(changes)
     except SimRigConfigError as exc:
-        raise LabError(422, "invalid", str(exc), exc.field) from exc
+        field = f"{field_prefix}{exc.field}" if exc.field else field_prefix.rstrip(".") or None
+        raise LabError(422, "invalid", str(exc), field) from exc
 
 
 class Rig:
@@ -66,11 +69,6 @@ class Rig:
             return float(rig.capabilities.torque_limit_nm)
         finally:
             rig.close()
-
-    def experiment_config(self, changes: dict[str, Any] | None = None) -> SimRigConfig:
-        """The rig an experiment runs on: this one (or the paper rig) with ``changes``."""
-        config = self.sim_config or SimRigConfig()
-        return rig_config_update(config, changes) if changes else config
 
     def updated(self, changes: dict[str, Any]) -> tuple[SimRigConfig, Callable[[], Any]]:
         """The new config with ``changes`` and its live factory (not applied yet)."""

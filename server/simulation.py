@@ -1,18 +1,18 @@
 """The simulation room: ``POST /api/simulate`` experiments in virtual time, off the live rig.
 
 Owns the worker process (spawned, low priority, gone with the server) that runs one experiment
-at a time on a fresh copy of the rig, the request checks (duration cap, row cap, field names)
-and the queue bound (503 ``busy``). The experiment itself is one job dict in, one JSON-ready
-dict out (picklable both ways).
+at a time, the request checks (duration cap, row cap, field names) and the queue bound (503
+``busy``). The experiment itself is ``controlcore.experiment.run_experiment`` — the one
+pipeline, also behind ``flexlab simulate`` — on an ``ExperimentSpec`` made from the request
+by :func:`experiment_spec` (job: spec JSON in, ``SimulateOut`` JSON out, picklable).
 
-May import: controlcore (loop, experiment), server.rig, server.metrics, server.errors.
+May import: controlcore (experiment, simrig, signals, loop errors), server.rig, server.errors.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import contextlib
-import math
 import multiprocessing
 import os
 import signal
@@ -21,16 +21,25 @@ import time
 from collections.abc import Iterator, Sequence
 from typing import Any
 
-import numpy as np
+from pydantic import ValidationError
 
-from controlcore.loop import ControlLoop, LoopCommandError
+from controlcore.experiment import ExperimentSpec, RunResult, run_experiment
+from controlcore.loop import LoopCommandError
+from controlcore.signals import SampleSchema
 from controlcore.simrig import SimRigConfig
 
 from .errors import LabError
-from .metrics import run_metrics
+from .rig import rig_config_update
 
-__all__ = ["Simulator", "run_simulation", "children_ignore_sigint"]
+__all__ = [
+    "Simulator",
+    "run_simulation",
+    "experiment_spec",
+    "simulate_out",
+    "children_ignore_sigint",
+]
 
+_SCHEMA_NAMES = frozenset(SampleSchema().names)
 MAX_SIM_ROWS = 200_000
 MAX_SIM_PENDING = 4
 
@@ -55,61 +64,86 @@ def children_ignore_sigint() -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
-def run_simulation(job: dict[str, Any]) -> dict[str, Any]:
-    """Run one experiment in virtual time on a fresh SimRig + ControlLoop. Picklable in/out.
+def experiment_spec(
+    request: dict[str, Any],
+    *,
+    rig: SimRigConfig,
+    controller: dict[str, Any],
+    reference: dict[str, Any],
+    rate_hz: float,
+) -> ExperimentSpec:
+    """The experiment a simulate request (the ``POST /api/simulate`` body) asks for.
 
-    ``job``: sim (a ``sim_config``), rate_hz, controller {name, gains}, reference (spec),
-    duration_s, decimate, fields. Refusals come back as ``{"error": {code, message, field}}``.
+    ``rig`` with the request's ``model`` changes; omitted controller/reference take the given
+    defaults. The CLI's ``flexlab simulate --spec`` and the API both come through here.
+    """
+    changes = request.get("model") or {}
+    config = rig_config_update(rig, changes, field_prefix="model.") if changes else rig
+    try:
+        return ExperimentSpec(
+            controller=request.get("controller") or controller,
+            reference=request.get("reference") or reference,
+            duration_s=float(request["duration_s"]),
+            rate_hz=rate_hz,
+            rig=config,
+        )
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        field = ".".join(str(p) for p in first["loc"]) or None
+        raise LabError(422, "invalid", f"{field}: {first['msg']}", field) from exc
+
+
+def simulate_out(
+    result: RunResult, *, decimate: int, fields: Sequence[str] | None, wall_time_s: float
+) -> dict[str, Any]:
+    """The ``SimulateOut`` body of a run (``t`` and the sample columns unless ``fields``)."""
+    # Default: t and the sample columns (the simulator's true_* signals when asked for).
+    names = list(fields) if fields else ["t", *(n for n in result.names if n in _SCHEMA_NAMES)]
+    body = result.to_json(fields=[n for n in names if n != "t"], decimate=decimate)
+    signals = {"t": body["t"], **body["signals"]} if "t" in names else body["signals"]
+    meta = result.meta
+    return {
+        "duration_s": float(meta["duration_s"]),
+        "rate_hz": float(meta["rate_hz"]),
+        "decimate": decimate,
+        "fields": names,
+        "signals": {n: signals[n] for n in names},
+        "units": {"t": "s", **body["units"]},
+        "mode": meta.get("mode", ""),
+        "reason": meta.get("reason", ""),
+        "transitions": body["transitions"],
+        "metrics": body["metrics"],
+        "controller": body["meta"].get("controller", {}),
+        "reference": body["meta"].get("reference", {}),
+        "model": body["meta"].get("rig", {}),
+        "wall_time_s": wall_time_s,
+    }
+
+
+def run_simulation(job: dict[str, Any]) -> dict[str, Any]:
+    """One experiment through ``controlcore.experiment.run_experiment`` (the loop engine: the
+    real ControlLoop on a fresh SimRig in virtual time). Picklable in and out.
+
+    ``job``: spec (ExperimentSpec JSON), decimate, fields. Refusals come back as
+    ``{"error": {code, message, field}}``.
     """
     started = time.perf_counter()
-    rate = float(job["rate_hz"])
-    duration = float(job["duration_s"])
     try:
-        rig = SimRigConfig.parse(job["sim"]).build(rate, "virtual")
-        loop = ControlLoop(rig, rate_hz=rate, virtual_time=True, ring_seconds=duration + 1.0)
-        ctrl = job["controller"]
-        loop.set_controller(ctrl["name"], ctrl.get("gains") or {})
-        loop.set_reference(job["reference"])
-        loop.run(duration)
-        loop.run_for(duration + 2.0 / rate)
+        result = run_experiment(job["spec"])
+        return simulate_out(
+            result,
+            decimate=int(job.get("decimate", 1)),
+            fields=job.get("fields"),
+            wall_time_s=time.perf_counter() - started,
+        )
     except LoopCommandError as exc:
         return {"error": {"code": exc.code, "message": exc.message, "field": exc.field}}
-    except ValueError as exc:
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        field = ".".join(str(p) for p in first["loc"]) or None
+        return {"error": {"code": "invalid", "message": f"{field}: {first['msg']}", "field": field}}
+    except (ValueError, KeyError) as exc:
         return {"error": {"code": "invalid", "message": str(exc), "field": None}}
-    info = loop.run_info()
-    start = int(info["start_seq"])
-    end = info["end_seq"] if info["end_seq"] is not None else loop.ring.seq
-    # The run's own cycles: from its first to the last one still RUNNING (the end row, the
-    # first cycle after the run, is left out; transitions say how the run ended).
-    rows, _ = loop.ring.read_since(start, max_rows=int(end) - start)
-    status = loop.status()
-    names = list(loop.layout.names)
-    metrics = run_metrics(names, rows, status["reference"])
-    keep = job.get("fields") or names
-    rows = rows[:: int(job.get("decimate", 1))]
-    signals: dict[str, list[float | None]] = {}
-    for name in keep:
-        column = rows[:, names.index(name)]
-        if np.isfinite(column).all():
-            signals[name] = column.tolist()
-        else:
-            signals[name] = [v if math.isfinite(v) else None for v in column.tolist()]
-    loop.shutdown()
-    return {
-        "duration_s": duration,
-        "rate_hz": rate,
-        "decimate": int(job.get("decimate", 1)),
-        "fields": keep,
-        "signals": signals,
-        "mode": status["mode"],
-        "reason": status["reason"],
-        "transitions": status["transitions"],
-        "metrics": metrics,
-        "controller": status["controller"],
-        "reference": status["reference"],
-        "model": job["sim"],
-        "wall_time_s": time.perf_counter() - started,
-    }
 
 
 def _worker_init() -> None:
@@ -153,7 +187,7 @@ class Simulator:
         request: dict[str, Any],
         *,
         fields: Sequence[str],
-        sim_config: dict[str, Any],
+        rig: SimRigConfig,
         controller: dict[str, Any],
         reference: dict[str, Any],
     ) -> dict[str, Any]:
@@ -177,20 +211,15 @@ class Simulator:
             )
         wanted = request.get("fields")
         for k, name in enumerate(wanted or ()):
-            if name not in fields:
+            if name not in fields and not name.startswith("true_"):
                 raise LabError(
                     422, "invalid", f"unknown field {name!r}; choose from {list(fields)}",
                     f"fields.{k}",
                 )  # fmt: skip
-        return {
-            "sim": sim_config,
-            "rate_hz": self.rate_hz,
-            "controller": request.get("controller") or controller,
-            "reference": request.get("reference") or reference,
-            "duration_s": duration,
-            "decimate": decimate,
-            "fields": wanted,
-        }
+        spec = experiment_spec(
+            request, rig=rig, controller=controller, reference=reference, rate_hz=self.rate_hz
+        )
+        return {"spec": spec.model_dump(mode="json"), "decimate": decimate, "fields": wanted}
 
     def _executor(self) -> concurrent.futures.ProcessPoolExecutor:
         if self._pool is None:

@@ -81,12 +81,12 @@ def test_cli_preset_writes_metrics_csv_and_png(fresh_venv: Path, tmp_path) -> No
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
-    metrics = json.loads((tmp_path / "strain_feedback_step.json").read_text())
-    assert metrics["mode_at_end"] == "IDLE"
-    assert metrics["step"]["settled"] is True
+    summary = json.loads((tmp_path / "strain_feedback_step.json").read_text())
+    assert summary["mode_at_end"] == "IDLE"
+    assert summary["metrics"]["step_tip_angle"]["settled"] is True
     assert (tmp_path / "strain_feedback_step.png").stat().st_size > 10_000
     header = (tmp_path / "strain_feedback_step.csv").read_text().splitlines()[0]
-    assert header.startswith("t,hub_angle,hub_rate,tip_deflection")
+    assert header.startswith("t [s],hub_angle [rad],hub_rate [rad/s],tip_deflection [m]")
 
 
 def test_cli_bad_input_exits_2(fresh_venv: Path, tmp_path) -> None:
