@@ -14,6 +14,12 @@ cycle after the next deadline: an overrun, whatever its code. Those counts are w
 overruns" is up against.
 
 Run:  .venv/bin/python bench/bench_loop.py [--seconds 60] [--write]
+
+Switch storm (issue 13 item 5): ``--switch-storm [--seconds 10] [--switch-hz 100]`` runs the
+server's configuration (a loop process on its own CPU, spinning the last 0.3 ms) holding a
+sine under LQR, first for ``seconds`` with no commands, then for ``seconds`` while this
+process switches controller (LQR designs alternating with strain feedback) ``switch-hz``
+times a second, and reports the period error and faults of both windows.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import numpy as np  # noqa: E402
 from bench_simulate import write_section  # noqa: E402
 
 from controlcore.loop import ControlLoop  # noqa: E402
@@ -149,7 +156,7 @@ def _measure(kind: str, spin_s: float, busy: bool, seconds: float) -> dict:
         loop.set_reference({"kind": "sine", "amplitude": 0.3, "frequency_hz": 0.5})
         with _busy_threads(2 * busy):
             loop.run()
-            before = loop.status()["timing"]
+            before = loop.status().timing
             # Run-queue wait: the time this guest's scheduler kept the loop thread from running.
             task = _loop_thread(loop)
             steal0, wait0 = _steal_ms(), _schedstat(task)[1]
@@ -159,7 +166,7 @@ def _measure(kind: str, spin_s: float, busy: bool, seconds: float) -> dict:
     finally:
         loop.shutdown()
         os.sched_setaffinity(0, all_cpus)
-    t = after["timing"]
+    t = after.timing
     return {
         "p50": t["period_error_p50_s"],
         "p99": t["period_error_p99_s"],
@@ -168,7 +175,7 @@ def _measure(kind: str, spin_s: float, busy: bool, seconds: float) -> dict:
         "exec_p99": t["exec_time_p99_s"],
         "overruns": t["overruns"] - before["overruns"],
         "cycles": t["cycles"] - before["cycles"],
-        "mode": after["mode"],
+        "mode": after.mode,
         "steal_ms": steal,
         "wait_ms": wait,
     }
@@ -186,11 +193,75 @@ CONFIGS = [
 ]
 
 
+def _window(loop: LoopProcess, since: int) -> dict:
+    """Period error and overruns of the cycles since stats row ``since``."""
+    rows, _ = loop._stats.ring.read_since(since)
+    pe = np.abs(rows[:, 0])
+    return {
+        "cycles": len(rows),
+        "p50": float(np.percentile(pe, 50)),
+        "p99": float(np.percentile(pe, 99)),
+        "max": float(pe.max()),
+        "exec_p99": float(np.percentile(rows[:, 1], 99)),
+        "overruns": int(rows[-1, 3] - rows[0, 3]),
+    }
+
+
+def _switch_storm(seconds: float, switch_hz: float) -> None:
+    loop = LoopProcess(functools.partial(SimRig, clock="realtime"), spin_s=3e-4, isolate_cpu=True)
+    choices = [("lqr", {"q_theta": 8.0}), ("strain_feedback", {}), ("lqr", {"q_theta": 12.0})]
+    try:
+        loop.set_controller("lqr", {})
+        loop.set_reference({"kind": "sine", "amplitude": 0.3, "frequency_hz": 0.5})
+        loop.run()
+        results = {}
+        for label, storm in (("no commands", False), (f"{switch_hz:g} switches/s", True)):
+            start = loop._stats.ring.seq
+            latencies: list[float] = []
+            t_end = time.monotonic() + seconds
+            k = 0
+            next_at = time.monotonic()
+            while time.monotonic() < t_end:
+                if storm:
+                    name, gains = choices[k % len(choices)]
+                    t0 = time.monotonic()
+                    loop.set_controller(name, gains)
+                    latencies.append(time.monotonic() - t0)
+                    k += 1
+                    next_at += 1.0 / switch_hz
+                    time.sleep(max(0.0, next_at - time.monotonic()))  # the storm's pace
+                else:
+                    time.sleep(0.05)
+            r = results[label] = _window(loop, start)
+            st = loop.status()
+            faults = [tr for tr in st.transitions if tr["to"] == "FAULT"]
+            lat = np.array(latencies) if latencies else np.zeros(1)
+            print(
+                f"| {label} | {r['cycles']} | {r['p50'] * 1e3:.3f} | {r['p99'] * 1e3:.3f} | "
+                f"{r['max'] * 1e3:.2f} | {r['exec_p99'] * 1e3:.3f} | {r['overruns']} | "
+                f"{st.mode} {faults[-1]['reason'] if faults else ''} | {k} | "
+                f"{np.percentile(lat, 50) * 1e3:.2f} / {np.percentile(lat, 99) * 1e3:.2f} |",
+                flush=True,
+            )
+    finally:
+        loop.shutdown()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--write", action="store_true")
+    ap.add_argument("--switch-storm", action="store_true")
+    ap.add_argument("--switch-hz", type=float, default=100.0)
     args = ap.parse_args()
+    if args.switch_storm:
+        print(
+            "| window | cycles | period error p50 [ms] | p99 [ms] | max [ms] | exec p99 [ms] "
+            "| overruns | mode | switches | command p50 / p99 [ms] |\n|---|---|---|---|---|---|"
+            "---|---|---|---|"
+        )
+        _switch_storm(args.seconds, args.switch_hz)
+        return
     lines = [
         "| configuration | period error p50 [ms] | p99 [ms] | max [ms] | exec p50 [ms] "
         "| exec p99 [ms] | overruns | p99 vs baseline | loop thread run-queue wait [ms] "

@@ -37,6 +37,7 @@ from .controllers.base import Controller
 from .controllers.choice import ControllerChoice
 from .estimation import Estimator
 from .loop_handle import LoopStatus
+from .loop_stats import LoopStats
 from .model import FlexLinkModel
 from .params import FlexLinkParams
 from .references import Reference, parse_reference_spec
@@ -44,19 +45,10 @@ from .ring import SampleRing
 from .safety import Mode, SafetyLimits, Supervisor
 from .signals import Measurement, Reading, RefSample, SampleSchema
 
-__all__ = [
-    "ControlLoop",
-    "LoopCommandError",
-    "DEFAULT_CONTROLLER",
-    "DEFAULT_REFERENCE",
-    "build_controller",
-    "design_model",
-]
+__all__ = ["ControlLoop", "LoopCommandError", "build_controller", "design_model"]
 
-DEFAULT_CONTROLLER: dict[str, Any] = {"name": "joint_pd", "gains": {}}
-DEFAULT_REFERENCE: dict[str, Any] = {"kind": "step", "amplitude": 0.0}
-_STATS_WINDOW = 60_000  # cycles kept for the timing percentiles (60 s at 1 kHz)
-_RTF_WINDOW = 1000  # cycles over which the real-time factor is measured
+_DEFAULT_CONTROLLER: dict[str, Any] = {"name": "joint_pd", "gains": {}}
+_DEFAULT_REFERENCE: dict[str, Any] = {"kind": "step", "amplitude": 0.0}
 
 
 class LoopCommandError(Exception):
@@ -106,73 +98,6 @@ def build_controller(
         return choice.build(model, dt, delay_s=delay_s)
     except Exception as exc:  # a design failure (e.g. no stabilising solution)
         raise _validation_error(exc, "gains") from exc
-
-
-class LoopStats:
-    """Rolling timing statistics of the last cycles, one row per cycle in a ``SampleRing``.
-
-    Row: (period error [s], execution time [s], cycles so far, overruns so far, status
-    version = commands applied + supervisor transitions, cycle start [s, monotonic]). The
-    version tells a reader whether the rest of the status can have changed without asking the
-    loop. The loop writes; any thread — or, with ``shared=True``, any process — summarises, so
-    a ``LoopProcess`` parent computes the percentiles itself instead of making the loop's
-    process hold its GIL for them (over 60,000 cycles they take milliseconds).
-    """
-
-    WIDTH = 6
-
-    def __init__(self, shared: bool = False, ring: SampleRing | None = None) -> None:
-        self.ring = ring or SampleRing(_STATS_WINDOW + 8, self.WIDTH, shared=shared)
-        self._row = np.zeros(self.WIDTH)
-        self._overruns = 0
-
-    @classmethod
-    def attach(cls, shm_name: str) -> LoopStats:
-        return cls(ring=SampleRing.attach(shm_name, _STATS_WINDOW + 8, cls.WIDTH))
-
-    def record(
-        self, period_error: float, exec_time: float, overran: bool, version: int, start: float
-    ) -> None:
-        self._overruns += overran
-        row = self._row
-        row[0] = period_error
-        row[1] = exec_time
-        row[2] = self.ring.seq + 1
-        row[3] = self._overruns
-        row[4] = version
-        row[5] = start
-        self.ring.append(row)
-
-    def version(self) -> int:
-        """Status version of the newest cycle (-1 before the first)."""
-        row = self.ring.latest()
-        return -1 if row is None else int(row[4])
-
-    def summary(self, rate_hz: float) -> dict[str, float]:
-        rows, cycles = self.ring.read_since(self.ring.seq - _STATS_WINDOW)
-        out: dict[str, float] = {
-            "rate_hz": rate_hz,
-            "cycles": int(rows[-1, 2]) if len(rows) else cycles,
-            "overruns": int(rows[-1, 3]) if len(rows) else 0,
-        }
-        for key, col in (("period_error", np.abs(rows[:, 0])), ("exec_time", rows[:, 1])):
-            p50, p99, top = (
-                (*np.percentile(col, (50, 99)), col.max()) if len(rows) else (0.0, 0.0, 0.0)
-            )
-            out[f"{key}_p50_s"] = float(p50)
-            out[f"{key}_p99_s"] = float(p99)
-            out[f"{key}_max_s"] = float(top)
-        return out
-
-    def realtime_factor(self, dt: float) -> float:
-        """Loop seconds per wall second over the last ``_RTF_WINDOW`` cycles (0 before two)."""
-        rows, _ = self.ring.read_since(self.ring.seq - _RTF_WINDOW)
-        if len(rows) < 2 or rows[-1, 5] <= rows[0, 5]:
-            return 0.0
-        return float((len(rows) - 1) * dt / (rows[-1, 5] - rows[0, 5]))
-
-    def close(self) -> None:
-        self.ring.close()
 
 
 class ControlLoop:
@@ -256,11 +181,11 @@ class ControlLoop:
             "t0": 0.0,
         }
         self._backend_error = ""
-        ctrl_spec = controller or DEFAULT_CONTROLLER
+        ctrl_spec = controller or _DEFAULT_CONTROLLER
         self._controller = self._build_controller(ctrl_spec["name"], ctrl_spec.get("gains", {}))
         self._controller_spec = self._spec_of(self._controller)
         self._reference, self._reference_spec = self._build_reference(
-            reference or DEFAULT_REFERENCE
+            reference or _DEFAULT_REFERENCE
         )
 
     @property

@@ -9,7 +9,7 @@ to guess what a dead loop looks like (``alive=False``, mode "FAULT", a reason na
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from typing import Any, Protocol
 
 from .backend import Backend
@@ -55,11 +55,6 @@ class LoopStatus:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> LoopStatus:
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in data.items() if k in names})
 
     # Mapping-style reads, so callers written against the old status dict keep working while
     # they move to attributes (remove once server/ and bench/ use attributes).

@@ -33,8 +33,9 @@ from typing import Any
 from . import realtime
 from .backend import Backend
 from .controllers.base import Controller
-from .loop import ControlLoop, LoopCommandError, LoopStats, _validation_error, build_controller
+from .loop import ControlLoop, LoopCommandError, _validation_error, build_controller
 from .loop_handle import LoopStatus
+from .loop_stats import LoopStats
 from .model import FlexLinkModel
 from .params import FlexLinkParams
 from .ring import SampleRing

@@ -1,0 +1,83 @@
+"""Timing statistics of a control loop, shared between the loop and its readers.
+
+One row per cycle in a ``SampleRing`` (in shared memory for a ``LoopProcess``), so percentiles
+and the real-time factor are computed by whoever asks, never by the loop's thread.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .ring import SampleRing
+
+__all__ = ["LoopStats"]
+
+_STATS_WINDOW = 60_000  # cycles kept for the timing percentiles (60 s at 1 kHz)
+_RTF_WINDOW = 1000  # cycles over which the real-time factor is measured
+
+
+class LoopStats:
+    """Rolling timing statistics of the last cycles, one row per cycle in a ``SampleRing``.
+
+    Row: (period error [s], execution time [s], cycles so far, overruns so far, status
+    version = commands applied + supervisor transitions, cycle start [s, monotonic]). The
+    version tells a reader whether the rest of the status can have changed without asking the
+    loop. The loop writes; any thread — or, with ``shared=True``, any process — summarises, so
+    a ``LoopProcess`` parent computes the percentiles itself instead of making the loop's
+    process hold its GIL for them (over 60,000 cycles they take milliseconds).
+    """
+
+    WIDTH = 6
+
+    def __init__(self, shared: bool = False, ring: SampleRing | None = None) -> None:
+        self.ring = ring or SampleRing(_STATS_WINDOW + 8, self.WIDTH, shared=shared)
+        self._row = np.zeros(self.WIDTH)
+        self._overruns = 0
+
+    @classmethod
+    def attach(cls, shm_name: str) -> LoopStats:
+        return cls(ring=SampleRing.attach(shm_name, _STATS_WINDOW + 8, cls.WIDTH))
+
+    def record(
+        self, period_error: float, exec_time: float, overran: bool, version: int, start: float
+    ) -> None:
+        self._overruns += overran
+        row = self._row
+        row[0] = period_error
+        row[1] = exec_time
+        row[2] = self.ring.seq + 1
+        row[3] = self._overruns
+        row[4] = version
+        row[5] = start
+        self.ring.append(row)
+
+    def version(self) -> int:
+        """Status version of the newest cycle (-1 before the first)."""
+        row = self.ring.latest()
+        return -1 if row is None else int(row[4])
+
+    def summary(self, rate_hz: float) -> dict[str, float]:
+        rows, cycles = self.ring.read_since(self.ring.seq - _STATS_WINDOW)
+        out: dict[str, float] = {
+            "rate_hz": rate_hz,
+            "cycles": int(rows[-1, 2]) if len(rows) else cycles,
+            "overruns": int(rows[-1, 3]) if len(rows) else 0,
+        }
+        for key, col in (("period_error", np.abs(rows[:, 0])), ("exec_time", rows[:, 1])):
+            p50, p99, top = (
+                (*np.percentile(col, (50, 99)), col.max()) if len(rows) else (0.0, 0.0, 0.0)
+            )
+            out[f"{key}_p50_s"] = float(p50)
+            out[f"{key}_p99_s"] = float(p99)
+            out[f"{key}_max_s"] = float(top)
+        return out
+
+    def realtime_factor(self, dt: float) -> float:
+        """Loop seconds per wall second over the last ``_RTF_WINDOW`` cycles (0 before two)."""
+        rows, _ = self.ring.read_since(self.ring.seq - _RTF_WINDOW)
+        if len(rows) < 2 or rows[-1, 5] <= rows[0, 5]:
+            return 0.0
+        return float((len(rows) - 1) * dt / (rows[-1, 5] - rows[0, 5]))
+
+    def close(self) -> None:
+        self.ring.close()
