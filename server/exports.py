@@ -32,7 +32,7 @@ from typing import IO, Any, Literal
 import numpy as np
 
 from .recorder import json_safe
-from .run_data import RunData, open_run
+from .run_data import RunData, controller_text, open_run
 
 __all__ = [
     "Format",
@@ -182,12 +182,17 @@ def _drain(parts: Any, *args: Any) -> Iterator[bytes]:
 # --- MCAP -----------------------------------------------------------------------------------
 def sample_json_schema(run: RunData) -> dict[str, Any]:
     """JSON Schema of one sample message: one number per column, its unit in ``unit`` and in
-    the description (what Foxglove and PlotJuggler show)."""
+    the description (what Foxglove and PlotJuggler show).
+
+    Foxglove/Lichtblick read a JSON Schema into message fields and refuse a ``type`` that is
+    not one plain type name (``["number", "null"]`` is an error there), and an object with no
+    ``properties``: every field here has one type. A non-finite value is sent as null.
+    """
     props = {}
     for n in run.fields:
         unit = run.units.get(n, "")
         props[n] = {
-            "type": ["number", "null"],
+            "type": "number",
             "unit": unit,
             "description": f"{n.replace('_', ' ')} [{unit}]" if unit else n.replace("_", " "),
         }
@@ -209,12 +214,27 @@ EVENT_SCHEMA: dict[str, Any] = {
     "type": "object",
     "properties": {
         "kind": {"type": "string", "description": "gains, controller, reference, transition…"},
-        "t_s": {"type": ["number", "null"], "unit": "s", "description": "from the run's start [s]"},
-        "seq": {"type": ["integer", "null"], "description": "loop cycle it took effect at"},
-        "detail": {"type": "object", "description": "the event as recorded"},
+        "t_s": {"type": "number", "unit": "s", "description": "from the run's first row [s]"},
+        "placed": {"type": "boolean", "description": "false: time unknown, t_s is 0"},
+        "seq": {"type": "integer", "description": "loop cycle it took effect at (-1: unknown)"},
+        "text": {"type": "string", "description": "a one-line summary"},
+        "detail": {"type": "string", "description": "the event as recorded, JSON text"},
     },
-    "required": ["kind", "detail"],
+    "required": ["kind", "t_s", "placed", "seq", "text", "detail"],
 }
+
+
+def _event_text(e: dict[str, Any]) -> str:
+    """``gains kp=2 kd=0.6``, ``transition RUNNING → IDLE (run complete)``."""
+    kind = str(e.get("kind", "event"))
+    if kind == "transition":
+        return f"transition {e.get('from')} → {e.get('to')} ({e.get('reason', '')})"
+    if isinstance(e.get("gains"), dict):
+        return controller_text({"name": kind, "gains": e["gains"]})
+    if isinstance(e.get("reference"), dict):
+        return f"reference {e['reference'].get('kind', '')}"
+    return kind
+
 
 _NONFINITE = {"nan", "inf", "-inf", "+inf", "NaN", "Infinity", "-Infinity"}
 
@@ -272,7 +292,14 @@ def _mcap_parts(run: RunData, out: IO[bytes]) -> Iterator[None]:
 
     def event_message(e: dict[str, Any], seq: int) -> None:
         t_s = e.get("t_s")
-        body = {"kind": e.get("kind", "event"), "t_s": t_s, "seq": e.get("seq"), "detail": e}
+        body = {
+            "kind": str(e.get("kind", "event")),
+            "t_s": float(t_s) if t_s is not None else 0.0,
+            "placed": t_s is not None,
+            "seq": int(e["seq"]) if isinstance(e.get("seq"), int | float) else -1,
+            "text": _event_text(e),
+            "detail": json.dumps(e),
+        }
         log = _ns(wall0 + (t_s or 0.0))
         w.add_message(events, log, json.dumps(body).encode(), log, seq)
 

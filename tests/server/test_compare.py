@@ -32,7 +32,7 @@ def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def http(data_dir: Path) -> Iterator[httpx.Client]:
+def app_client(data_dir: Path) -> Iterator[httpx.Client]:
     with client_for(data_dir) as client:
         yield client
 
@@ -71,8 +71,10 @@ def expected_metrics(data_dir: Path, run_id: int, spec: RunSpec) -> dict[str, fl
     }
 
 
-def test_compare_table_matches_metrics_from_the_csvs(http: httpx.Client, data_dir: Path) -> None:
-    r = http.get("/api/runs/compare", params={"ids": "3,1,2"})
+def test_compare_table_matches_metrics_from_the_csvs(
+    app_client: httpx.Client, data_dir: Path
+) -> None:
+    r = app_client.get("/api/runs/compare", params={"ids": "3,1,2"})
     assert r.status_code == 200, r.text
     table = r.json()
     order = [3, 1, 2]  # the order asked for is the order of the columns
@@ -105,7 +107,7 @@ def test_compare_table_matches_metrics_from_the_csvs(http: httpx.Client, data_di
     assert meta["events"][0]["kind"] == "gains"
     assert table["rig_differences"] == {}  # same rig in all three
     # Repeated ids count once (7 ids, 3 runs).
-    again = http.get("/api/runs/compare", params={"ids": "1,2,3,1,2,3,1"})
+    again = app_client.get("/api/runs/compare", params={"ids": "1,2,3,1,2,3,1"})
     assert again.status_code == 200 and again.json()["ids"] == [1, 2, 3]
 
 
@@ -143,8 +145,10 @@ def test_unsettled_and_stepless_runs_say_so(tmp_path: Path) -> None:
         ("-1,2", 422, "ids"),
     ],
 )
-def test_compare_refuses_bad_ids(http: httpx.Client, ids: str, status: int, needle: str) -> None:
-    r = http.get("/api/runs/compare", params={"ids": ids})
+def test_compare_refuses_bad_ids(
+    app_client: httpx.Client, ids: str, status: int, needle: str
+) -> None:
+    r = app_client.get("/api/runs/compare", params={"ids": ids})
     assert r.status_code == status, r.text
     body = r.json()
     assert body["field"] == "ids" and needle in body["message"], body

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import time
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -13,6 +14,7 @@ import httpx
 import numpy as np
 import pytest
 from recorded_runs import SCHEMA, RunSpec, client_for, write_runs
+from server_harness import LiveServer
 
 from server.exports import EVENTS_TOPIC, SAMPLES_TOPIC, write_export
 
@@ -29,7 +31,7 @@ def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def http(data_dir: Path) -> Iterator[httpx.Client]:
+def app_client(data_dir: Path) -> Iterator[httpx.Client]:
     with client_for(data_dir) as client:
         yield client
 
@@ -43,6 +45,22 @@ def csv_of(data_dir: Path, run_id: int) -> tuple[list[str], np.ndarray]:
 
 def meta_of(data_dir: Path, run_id: int) -> dict:
     return json.loads((data_dir / f"run-{run_id:06d}" / "meta.json").read_text())
+
+
+def assert_viewer_readable(schema: dict, where: str) -> None:
+    """The rule Foxglove/Lichtblick apply when they turn a JSON Schema into message fields:
+    an object with ``properties``; each field one plain type (boolean, string, number,
+    integer, a nested object, or an array of those). A list of types is refused there."""
+    assert schema.get("type") == "object" and isinstance(schema.get("properties"), dict), where
+    for name, field in schema["properties"].items():
+        kind = field.get("type")
+        assert isinstance(kind, str), f"{where}.{name}: type {kind!r} is not one type name"
+        if kind == "object":
+            assert_viewer_readable(field, f"{where}.{name}")
+        elif kind == "array":
+            assert field["items"].get("type") in ("boolean", "string", "number", "integer")
+        else:
+            assert kind in ("boolean", "string", "number", "integer"), f"{where}.{name}: {kind}"
 
 
 def read_mcap(data: bytes) -> dict:
@@ -62,8 +80,10 @@ def read_mcap(data: bytes) -> dict:
     return out
 
 
-def test_mcap_samples_equal_csv_and_hold_the_metadata(http: httpx.Client, data_dir: Path) -> None:
-    r = http.get("/api/runs/1/data.mcap")
+def test_mcap_samples_equal_csv_and_hold_the_metadata(
+    app_client: httpx.Client, data_dir: Path
+) -> None:
+    r = app_client.get("/api/runs/1/data.mcap")
     assert r.status_code == 200, r.text
     assert r.headers["content-type"] == "application/x-mcap"
     assert 'filename="run-000001.mcap"' in r.headers["content-disposition"]
@@ -92,10 +112,18 @@ def test_mcap_samples_equal_csv_and_hold_the_metadata(http: httpx.Client, data_d
     assert [e["kind"] for e in events] == ["transition", "gains", "transition"]
     gains = events[1]
     assert gains["t_s"] == pytest.approx(t[GAIN_ROW] - t[0], abs=1e-12)
-    assert gains["detail"]["gains"] == {"kp": 3.0, "kd": 0.6}
-    assert [(e["detail"]["from"], e["detail"]["to"]) for e in (events[0], events[2])] == [
-        ("IDLE", "RUNNING"), ("RUNNING", "IDLE"),
+    assert json.loads(gains["detail"])["gains"] == {"kp": 3.0, "kd": 0.6}
+    assert gains["text"] == "gains kp=3 kd=0.6" and gains["placed"] is True
+    assert gains["seq"] == 1000 + GAIN_ROW  # the recorder's loop sequence number
+    assert [e["text"] for e in (events[0], events[2])] == [
+        "transition IDLE → RUNNING (run)", "transition RUNNING → IDLE (run complete)",
     ]  # fmt: skip
+    for topic in (SAMPLES_TOPIC, EVENTS_TOPIC):
+        assert_viewer_readable(json.loads(mc["schemas"][topic].data), topic)
+        assert all(
+            set(json.loads(m.data)) == set(json.loads(mc["schemas"][topic].data)["properties"])
+            for m in mc["samples" if topic == SAMPLES_TOPIC else "events"]
+        )
     # Metadata records: controller, reference, rig, operator, gains over time, cycle stats.
     md = mc["metadata"]
     assert md["flexlab.controller"] == {"name": "joint_pd", "gains.kp": "1.5", "gains.kd": "0.6"}
@@ -111,10 +139,10 @@ def test_mcap_samples_equal_csv_and_hold_the_metadata(http: httpx.Client, data_d
     assert attached["run"]["events"] == meta["events"]
 
 
-def test_mat_columns_equal_csv_and_meta_struct(http: httpx.Client, data_dir: Path) -> None:
+def test_mat_columns_equal_csv_and_meta_struct(app_client: httpx.Client, data_dir: Path) -> None:
     from scipy.io import loadmat
 
-    r = http.get("/api/runs/1/data.mat")
+    r = app_client.get("/api/runs/1/data.mat")
     assert r.status_code == 200, r.text
     assert r.headers["content-type"] == "application/x-matlab-data"
     assert 'filename="run-000001.mat"' in r.headers["content-disposition"]
@@ -148,8 +176,8 @@ def test_csv_export_has_units_and_the_recorded_rows(data_dir: Path, tmp_path: Pa
 
 
 @pytest.mark.parametrize("fmt", ["csv", "mcap", "mat"])
-def test_zip_of_runs(http: httpx.Client, data_dir: Path, fmt: str) -> None:
-    r = http.get("/api/runs/export.zip", params={"ids": "2,1", "format": fmt})
+def test_zip_of_runs(app_client: httpx.Client, data_dir: Path, fmt: str) -> None:
+    r = app_client.get("/api/runs/export.zip", params={"ids": "2,1", "format": fmt})
     assert r.status_code == 200, r.text
     assert r.headers["content-type"] == "application/zip"
     assert f'filename="runs-2-1-{fmt}.zip"' in r.headers["content-disposition"]
@@ -193,17 +221,17 @@ def test_zip_of_runs(http: httpx.Client, data_dir: Path, fmt: str) -> None:
     ],
 )
 def test_bad_requests_name_the_field(
-    http: httpx.Client, path: str, status: int, needle: str
+    app_client: httpx.Client, path: str, status: int, needle: str
 ) -> None:
-    r = http.get(path)
+    r = app_client.get(path)
     assert r.status_code == status, r.text
     body = r.json()
     assert needle in body["message"] or needle == body["field"], body
 
 
-def test_envelope_overview_is_min_max_per_pixel(http: httpx.Client, data_dir: Path) -> None:
+def test_envelope_overview_is_min_max_per_pixel(app_client: httpx.Client, data_dir: Path) -> None:
     px = 50
-    r = http.get("/api/runs/1/envelope", params={"columns": "tip_angle,torque", "px": px})
+    r = app_client.get("/api/runs/1/envelope", params={"columns": "tip_angle,torque", "px": px})
     assert r.status_code == 200, r.text
     env = r.json()
     _, rows = csv_of(data_dir, 1)
@@ -223,8 +251,10 @@ def test_envelope_overview_is_min_max_per_pixel(http: httpx.Client, data_dir: Pa
     np.testing.assert_allclose(env["t"], firsts, rtol=0, atol=1e-12)
 
 
-def test_envelope_zoom_is_full_resolution(http: httpx.Client, data_dir: Path) -> None:
-    r = http.get("/api/runs/1/envelope", params={"columns": "hub_angle", "t0": 0.2, "t1": 0.3})
+def test_envelope_zoom_is_full_resolution(app_client: httpx.Client, data_dir: Path) -> None:
+    r = app_client.get(
+        "/api/runs/1/envelope", params={"columns": "hub_angle", "t0": 0.2, "t1": 0.3}
+    )
     assert r.status_code == 200, r.text
     env = r.json()
     _, rows = csv_of(data_dir, 1)
@@ -233,3 +263,64 @@ def test_envelope_zoom_is_full_resolution(http: httpx.Client, data_dir: Path) ->
     assert not env["decimated"] and env["n_rows"] == int(inside.sum())
     assert env["columns"]["hub_angle"]["values"] == rows[inside, SCHEMA.index["hub_angle"]].tolist()
     np.testing.assert_allclose(env["t"], t[inside], rtol=0, atol=1e-12)
+
+
+def _finished(client: httpx.Client, run_id: int, timeout: float = 60.0) -> dict:
+    """The run's metadata once the recorder closed it (polled: the server decides when)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        meta = client.get(f"/api/runs/{run_id}").json()
+        if meta["status"] not in ("recording", "finishing"):
+            return meta
+        time.sleep(0.05)
+    raise AssertionError(f"run {run_id} not closed: {meta}")
+
+
+def test_real_server_run_exports_compare_and_plot(live: LiveServer, operator: httpx.Client) -> None:
+    """Two real runs through the whole server (loop process, recorder, the app's routers):
+    the MCAP holds the CSV's rows and the live gain change; compare, plot and envelope answer."""
+    ids = []
+    for kp in (1.5, 3.0):
+        r = operator.put(
+            "/api/controller", json={"name": "joint_pd", "gains": {"kp": kp, "kd": 0.6}}
+        )
+        assert r.status_code == 200, r.text
+        r = operator.put("/api/reference", json={"kind": "step", "amplitude": 0.3, "start": 0.1})
+        assert r.status_code == 200, r.text
+        r = operator.post("/api/run", json={"duration_s": 2.0})
+        assert r.status_code == 200, r.text
+        ids.append(r.json()["run_id"])
+        if kp == 1.5:  # a live gain change during the first run
+            r = operator.patch("/api/controller/gains", json={"gains": {"kp": 2.0}})
+            assert r.status_code == 200, r.text
+        meta = _finished(operator, ids[-1])
+    first = _finished(operator, ids[0])
+    assert any(e["kind"] == "gains" for e in first["events"]), first["events"]
+    csv = operator.get(f"/api/runs/{ids[0]}/data.csv")
+    assert csv.status_code == 200
+    header, _, body = csv.text.partition("\n")
+    rows = np.loadtxt(io.StringIO(body), delimiter=",", ndmin=2)
+    names = [h.split(" [")[0] for h in header.split(",")]
+    slow = 120.0  # [s] a first figure or export on a loaded 2-core host imports and converts
+    r = operator.get(f"/api/runs/{ids[0]}/data.mcap", timeout=slow)
+    assert r.status_code == 200 and r.headers["content-type"] == "application/x-mcap"
+    mc = read_mcap(r.content)
+    got = np.array([[json.loads(m.data)[n] for n in names] for m in mc["samples"]])
+    np.testing.assert_array_equal(got, rows)
+    gains = [json.loads(m.data) for m in mc["events"] if json.loads(m.data)["kind"] == "gains"]
+    assert gains and json.loads(gains[0]["detail"])["gains"]["kp"] == 2.0
+    assert mc["metadata"]["flexlab.controller"]["gains.kp"] == "1.5"
+    assert mc["metadata"]["flexlab.run"]["operator"] == "test operator"
+    table = operator.get("/api/runs/compare", params={"ids": f"{ids[0]},{ids[1]}"}, timeout=slow)
+    assert table.status_code == 200, table.text
+    assert [e["gains"]["kp"] for e in table.json()["runs"]] == [1.5, 3.0]
+    assert meta["metrics"]["peak_torque_nm"] == pytest.approx(
+        next(r for r in table.json()["rows"] if r["key"] == "peak_torque_nm")["values"][1]
+    )  # the table and the recorder's own metrics agree
+    png = operator.get(f"/api/runs/{ids[1]}/plot.png", timeout=slow)
+    assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
+    env = operator.get(
+        f"/api/runs/{ids[1]}/envelope", params={"columns": "tip_angle", "px": 100}, timeout=slow
+    )
+    assert env.status_code == 200, env.text
+    assert env.json()["decimated"] and len(env.json()["t"]) <= 100

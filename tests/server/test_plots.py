@@ -32,7 +32,7 @@ def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def http(data_dir: Path) -> Iterator[httpx.Client]:
+def app_client(data_dir: Path) -> Iterator[httpx.Client]:
     with client_for(data_dir) as client:
         yield client
 
@@ -48,8 +48,8 @@ def pixels_of(img: np.ndarray, colour: str, tol: float = 0.03) -> int:
     return int(np.all(np.abs(img - rgb) < tol, axis=-1).sum())
 
 
-def test_run_plot_png(http: httpx.Client) -> None:
-    r = http.get("/api/runs/1/plot.png")
+def test_run_plot_png(app_client: httpx.Client) -> None:
+    r = app_client.get("/api/runs/1/plot.png")
     assert r.status_code == 200, r.text
     assert r.headers["content-type"] == "image/png"
     assert 'filename="run-000001.png"' in r.headers["content-disposition"]
@@ -62,8 +62,8 @@ def test_run_plot_png(http: httpx.Client) -> None:
         assert pixels_of(img, colour) > 200, colour
 
 
-def test_compare_plot_png(http: httpx.Client) -> None:
-    r = http.get("/api/runs/compare.png", params={"ids": "1,2,3", "align": "step"})
+def test_compare_plot_png(app_client: httpx.Client) -> None:
+    r = app_client.get("/api/runs/compare.png", params={"ids": "1,2,3", "align": "step"})
     assert r.status_code == 200, r.text
     assert r.headers["content-type"] == "image/png"
     img = decode(r.content)
@@ -72,7 +72,7 @@ def test_compare_plot_png(http: httpx.Client) -> None:
     for colour in ("C0", "C1", "C2"):  # one colour per run
         assert pixels_of(img, colour) > 200, colour
     assert pixels_of(img, "C3") < 20  # no fourth run drawn
-    bad = http.get("/api/runs/compare.png", params={"ids": "1,2", "align": "middle"})
+    bad = app_client.get("/api/runs/compare.png", params={"ids": "1,2", "align": "middle"})
     assert bad.status_code == 422 and bad.json()["field"] == "align"
 
 
