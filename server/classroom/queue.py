@@ -12,6 +12,10 @@ States of the rig's one slot::
                        |                   |        / revoked--> handover --handover_s--> free
                        +-- not confirmed within confirm_s (skipped) --------------------> free
 
+With a slot timer attached (``wait_for_safe``) the handover gap starts when the timer reports
+the rig safe (``rig_safe()``, after the stop and the homing), so the next student never gets a
+rig that is still moving; without one it starts at the slot's end.
+
 The lecturer may ``preempt`` at any time (the student goes back to the head of the queue) and
 ``lecturer_release`` hands the rig back through a handover. ``pause`` freezes every slot,
 confirm and handover deadline; ``maintenance`` closes the queue to joins and offers. A slot that
@@ -142,6 +146,7 @@ class _State:
     slot: Slot | None = None
     handover_until: float | None = None
     handover_frozen_s: float | None = None
+    handover_pending: bool = False  # the rig is being made safe; the gap starts after
     paused: bool = False
     maintenance: bool = False
     message: str = ""
@@ -167,6 +172,9 @@ class ClassQueue:
         self._actions: list[Action] = []
         self.version = 0
         self.listeners: list[Callable[[], None]] = []
+        # True once a slot timer executes the actions and reports ``rig_safe()``: then the
+        # handover gap starts when the rig is safe, not when the slot ends.
+        self.wait_for_safe = False
         self.store: QueueStore = MemoryStore()
         self.attach_store(store or self.store)
 
@@ -251,13 +259,13 @@ class ClassQueue:
                     "confirm_left_s": left if slot.phase == "offered" else None,
                 }
             handover = None
-            if s.handover_until is not None or s.handover_frozen_s is not None:
-                left_h = (
-                    s.handover_frozen_s
-                    if s.handover_frozen_s is not None
-                    else max(0.0, (s.handover_until or now) - now)
-                )
-                handover = {"until": s.handover_until, "left_s": left_h}
+            left_h = self._handover_left(now)
+            if left_h is not None:
+                handover = {
+                    "until": s.handover_until,
+                    "left_s": left_h,
+                    "making_safe": s.handover_pending,
+                }
             etas = self._etas(now)
             out: dict[str, Any] = {
                 "holder": holder,
@@ -318,13 +326,33 @@ class ClassQueue:
         slot = s.slot
         if slot is not None and not slot.lecturer:
             base = (self._left(slot, now) if slot.phase == "active" else c.slot_s) + c.handover_s
-        elif slot is None and (s.handover_until is not None or s.handover_frozen_s is not None):
-            base = (
-                s.handover_frozen_s
-                if s.handover_frozen_s is not None
-                else max(0.0, (s.handover_until or now) - now)
-            )
+        elif slot is None:
+            base = self._handover_left(now) or 0.0
         return [base + i * (c.slot_s + c.handover_s) for i in range(len(s.waiting))]
+
+    def _handover_left(self, now: float) -> float | None:
+        """[s] left of the handover gap (a full gap while the rig is made safe), or None."""
+        s = self._s
+        if s.handover_pending:
+            return self.config.handover_s
+        if s.handover_frozen_s is not None:
+            return s.handover_frozen_s
+        if s.handover_until is not None:
+            return max(0.0, s.handover_until - now)
+        return None
+
+    def rig_safe(self) -> None:
+        """The slot timer made the rig safe (run stopped, rig homed): the gap starts now."""
+        with self._lock:
+            s = self._s
+            if s.handover_pending:
+                s.handover_pending = False
+                if s.paused:
+                    s.handover_frozen_s = self.config.handover_s
+                else:
+                    s.handover_until = self.clock() + self.config.handover_s
+                self._changed()
+        self._notify()
 
     def next_deadline(self) -> float | None:
         """[s] wall-clock time of the next transition due with no call, or None."""
@@ -414,6 +442,7 @@ class ClassQueue:
             # Nobody waits: a handover gap in progress (its stop and home are already under
             # way) does not hold up a direct taker, as before the queue existed.
             s.handover_until = s.handover_frozen_s = None
+            s.handover_pending = False
             new_token = secrets.token_urlsafe(24)
             slot = self._offer(Waiting(name, token_digest(new_token), now), now)
             self._confirm(slot, now)
@@ -710,6 +739,7 @@ class ClassQueue:
                 self._save_queue()
                 student = slot.name
             s.handover_until = s.handover_frozen_s = None
+            s.handover_pending = False
             sid = self.store.open_session(LECTURER, True, now)
             s.slot = Slot(sid, LECTURER, None, "active", now, started_at=now, last_seen=now)
             self.store.start_session(sid, now)
@@ -853,7 +883,9 @@ class ClassQueue:
         self._s.slot = None
         if handover and slot.phase == "active":
             self._actions.append(Action("stop", home=True, reason=reason))
-            if self._s.paused:
+            if self.wait_for_safe:
+                self._s.handover_pending = True
+            elif self._s.paused:
                 self._s.handover_frozen_s = self.config.handover_s
             else:
                 self._s.handover_until = at + self.config.handover_s
@@ -898,7 +930,9 @@ class ClassQueue:
                 s.handover_until = None
                 self._changed()
                 continue
-            if s.handover_frozen_s is not None or s.paused or s.maintenance or not s.waiting:
+            if s.handover_pending or s.handover_frozen_s is not None:
+                return
+            if s.paused or s.maintenance or not s.waiting:
                 return
             w = s.waiting.pop(0)
             self._save_queue()

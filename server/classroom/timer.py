@@ -33,6 +33,7 @@ class SlotTimer:
 
     def start(self) -> None:
         self.queue.listeners.append(self.kick)
+        self.queue.wait_for_safe = True  # the handover gap now starts once the rig is safe
         self._thread.start()
 
     def kick(self) -> None:
@@ -44,6 +45,7 @@ class SlotTimer:
         self._wake.set()
         if self._thread.is_alive():
             self._thread.join(timeout=5.0)
+        self.queue.wait_for_safe = False
         try:
             self.queue.listeners.remove(self.kick)
         except ValueError:
@@ -53,8 +55,11 @@ class SlotTimer:
         while not self._stop.is_set():
             self._wake.clear()
             try:
-                for action in self.queue.advance():
+                actions = self.queue.advance()
+                for action in actions:
                     self.act(action)
+                if actions:  # stopped and homed (or tried to, and logged why not)
+                    self.queue.rig_safe()
             except Exception:  # noqa: BLE001 - the timer must outlive any one failure
                 log.exception("slot timer step failed")
             deadline = self.queue.next_deadline()

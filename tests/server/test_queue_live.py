@@ -22,8 +22,11 @@ import pytest
 import server_harness
 from server_harness import LECTURER_TOKEN, LiveServer, start_server
 
-SLOT_S, CONFIRM_S, HANDOVER_S, TTL_S, BLOCK_S = 4.0, 2.0, 1.0, 3.0, 3.0
-SLACK_S = 1.5  # [s] timer wake-up + request latency on a loaded shared machine
+SLOT_S, CONFIRM_S, HANDOVER_S, TTL_S, BLOCK_S = 4.0, 4.0, 1.0, 8.0, 3.0
+# [s] timer wake-up + request latency on a loaded shared machine (the server has been seen
+# answering nothing for 3-4 s at a load of 14 on 2 cores, hence a TTL and a confirm time well
+# above that, so the tests' own browsers never miss one).
+SLACK_S = 3.0
 CLASS = {
     "slot_s": str(SLOT_S),
     "confirm_s": str(CONFIRM_S),
@@ -177,12 +180,13 @@ def url(srv: LiveServer) -> Iterator[str]:
     """The server with an empty, running queue (every test leaves it so too)."""
     yield srv.url
     u = srv.url
+    HTTP.post(u + "/api/queue/pause", headers=LECT)  # no offers while emptying it
     HTTP.put(u + "/api/maintenance", json={"on": False}, headers=LECT)
-    HTTP.post(u + "/api/queue/resume", headers=LECT)
     HTTP.post(u + "/api/lease/release", headers=LECT)
     for w in queue(u)["waiting"]:
         HTTP.post(u + "/api/queue/remove", json={"name": w["name"]}, headers=LECT)
     HTTP.post(u + "/api/queue/skip", headers=LECT)
+    HTTP.post(u + "/api/queue/resume", headers=LECT)
     wait_queue(u, lambda s: not s["holder"] and not s["waiting"] and not s["handover"])
 
 
@@ -320,6 +324,9 @@ def test_lecturer_moves_pause_extend_maintenance(url: str) -> None:
 
 
 def test_every_change_by_a_non_holder_is_refused(url: str) -> None:
+    # First: building the OpenAPI document holds the server's event loop for seconds on a
+    # loaded machine, long enough for a heartbeat to miss its TTL.
+    spec = HTTP.get(url + "/openapi.json").json()
     token = HTTP.post(url + "/api/lease", json={"name": "Lea"}).json()["token"]
     beat = Heartbeat(url, token)
     # Lea's slot must outlast the sweep (Max waits, so it would end after SLOT_S).
@@ -340,7 +347,6 @@ def test_every_change_by_a_non_holder_is_refused(url: str) -> None:
         anyone = {("post", "/api/estop"), ("post", "/api/simulate"), ("post", "/api/lease"),
                   ("post", "/api/queue"), ("delete", "/api/queue"),
                   ("post", "/api/queue/confirm")}  # fmt: skip
-        spec = HTTP.get(url + "/openapi.json").json()
         calls = [
             (method, path)
             for path, ops in spec["paths"].items()
@@ -364,8 +370,9 @@ def test_every_change_by_a_non_holder_is_refused(url: str) -> None:
                 raw = {k: v.encode("utf-8") for k, v in headers.items()}
                 r = HTTP.request(method, url + path, json=body, headers=raw)
                 assert r.status_code == want, (who, method, path, r.status_code, r.text)
-        assert holder(queue(url)) == "Lea"
-        assert queue(url)["waiting"][0]["name"] == "Max"
+        snap = queue(url)
+        assert holder(snap) == "Lea", sessions(url)
+        assert snap["waiting"][0]["name"] == "Max"
     finally:
         beat.stop()
 
@@ -404,6 +411,9 @@ def test_lease_calls_keep_working(url: str) -> None:
 
 
 def test_thirty_students_join_at_once(url: str) -> None:
+    # Paused: nobody is offered the rig during the burst, so every answer's position is
+    # still true when the last one arrives (an offer skipped mid-burst would shift them).
+    assert HTTP.post(url + "/api/queue/pause", headers=LECT).status_code == 200
     n = 30
     barrier = threading.Barrier(n)
     answers: list[httpx.Response] = [None] * n  # type: ignore[list-item]
@@ -420,13 +430,15 @@ def test_thirty_students_join_at_once(url: str) -> None:
         t.join(120)
     assert all(r is not None and r.status_code == 200 for r in answers)
     positions = sorted(r.json()["position"] for r in answers)
-    assert positions == list(range(n))  # one offered (0), 29 waiting: no gap, no duplicate
+    assert positions == list(range(1, n + 1))  # no gap, no duplicate
     assert len({r.json()["token"] for r in answers}) == n
     snap = queue(url)
-    names = [holder(snap)] + [w["name"] for w in snap["waiting"]]
-    assert sorted(names) == [f"student {i:02d}" for i in range(n)]
+    assert sorted(w["name"] for w in snap["waiting"]) == [f"student {i:02d}" for i in range(n)]
     by_name = {r.json()["name"]: r.json()["position"] for r in answers}
-    assert [by_name[w["name"]] for w in snap["waiting"]] == list(range(1, n))
+    assert [by_name[w["name"]] for w in snap["waiting"]] == list(range(1, n + 1))
+    # Each ETA: the places before yours, one slot and one handover each (nobody holds yet).
+    etas = [w["eta_s"] for w in snap["waiting"]]
+    assert etas == pytest.approx([i * (SLOT_S + HANDOVER_S) for i in range(n)])
     # The same name at once from ten browsers: one place.
     barrier = threading.Barrier(10)
     same: list[int] = []

@@ -361,3 +361,23 @@ def test_migrations_render_for_postgresql() -> None:
         assert f"CREATE TABLE {table}" in ddl
     assert "SERIAL" in ddl and "FLOAT" in ddl and "BOOLEAN" in ddl
     assert "REFERENCES sessions (id)" in ddl
+
+
+def test_the_gap_starts_once_the_rig_is_safe(q: ClassQueue, clock: Clock) -> None:
+    """With a slot timer (wait_for_safe), nobody is offered the rig while it is being stopped
+    and homed, however long that takes; the full gap follows."""
+    q.wait_for_safe = True
+    a = q.join("Alice")
+    q.confirm(a["token"])
+    q.join("Bob")
+    q.leave(a["token"])
+    assert [x.home for x in q.take_actions()] == [True]
+    clock.t += 100  # homing a slow rig
+    snap = q.snapshot()
+    assert snap["holder"] is None and snap["handover"]["making_safe"] is True
+    assert snap["waiting"][0]["eta_s"] == CFG.handover_s
+    assert q.next_deadline() is None
+    q.rig_safe()
+    assert q.next_deadline() == clock.t + CFG.handover_s
+    clock.t += CFG.handover_s
+    assert q.snapshot()["holder"]["name"] == "Bob"
