@@ -23,6 +23,7 @@ Two clocks, one cycle function:
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 import threading
 import time
@@ -45,7 +46,14 @@ from .ring import SampleRing
 from .safety import Mode, SafetyLimits, Supervisor
 from .signals import Measurement, Reading, RefSample, SampleSchema
 
-__all__ = ["ControlLoop", "LoopCommandError", "build_controller", "design_model"]
+__all__ = [
+    "ControlLoop",
+    "LoopCommandError",
+    "build_controller",
+    "build_reference",
+    "design_model",
+    "follows_the_controller",
+]
 
 _DEFAULT_CONTROLLER: dict[str, Any] = {"name": "joint_pd", "gains": {}}
 _DEFAULT_REFERENCE: dict[str, Any] = {"kind": "step", "amplitude": 0.0}
@@ -100,6 +108,41 @@ def build_controller(
         raise _validation_error(exc, "gains") from exc
 
 
+def build_reference(
+    model: FlexLinkModel,
+    rate_hz: float,
+    spec: dict[str, Any],
+    controller: Controller | None = None,
+    delay_s: float = 0.0,
+) -> tuple[Reference, dict[str, Any]]:
+    """Validate and build a reference, its shaper designed on the closed loop of ``controller``
+    when the spec gives no frequency/damping. Returns it and its clean spec. Not real time.
+
+    Raises ``LoopCommandError``: "not_found" for an unknown kind, "invalid" naming the field.
+    """
+    if not isinstance(spec, dict):
+        raise LoopCommandError("invalid", "reference must be an object", "reference")
+    try:
+        parsed = parse_reference_spec(spec)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        if first.get("type") in ("union_tag_invalid", "union_tag_not_found"):
+            raise LoopCommandError("not_found", first["msg"], "kind") from exc
+        raise _validation_error(exc, "reference") from exc
+    try:
+        ref = parsed.build(model, loop_rate_hz=rate_hz, controller=controller, delay_s=delay_s)
+    except Exception as exc:
+        raise _validation_error(exc, "reference") from exc
+    return ref, parsed.model_dump()
+
+
+def follows_the_controller(spec: dict[str, Any]) -> bool:
+    """The reference's shaper is designed on the closed loop, so a new controller redesigns it."""
+    return spec.get("shaper", "none") != "none" and (
+        spec.get("shaper_frequency_hz") is None or spec.get("shaper_damping") is None
+    )
+
+
 class ControlLoop:
     """Runs one backend with one controller at a fixed rate.
 
@@ -122,6 +165,8 @@ class ControlLoop:
     estop_flag:
         Optional shared flag (``.value``) checked at the top of every cycle: a nonzero value
         e-stops in that cycle without going through the command queue.
+    max_stall_s:
+        Overrides ``limits.max_stall_s`` [s] (keeping the other limits), e.g. from a setting.
     """
 
     def __init__(
@@ -138,6 +183,7 @@ class ControlLoop:
         controller: dict[str, Any] | None = None,
         reference: dict[str, Any] | None = None,
         estop_flag: Any = None,
+        max_stall_s: float | None = None,
     ) -> None:
         if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 20_000.0):
             raise ValueError(f"rate_hz must be in [1, 20000], got {rate_hz}")
@@ -157,6 +203,8 @@ class ControlLoop:
             max(16, int(ring_seconds * self.rate_hz)), self.schema.width, shared=shared_ring
         )
         self.limits = limits or SafetyLimits(torque_limit_nm=caps.torque_limit_nm)
+        if max_stall_s is not None:
+            self.limits = dataclasses.replace(self.limits, max_stall_s=max_stall_s)
         self.supervisor = Supervisor(self.limits, dt=self.dt)
         self._stats = LoopStats(shared=shared_ring)
         self._row = np.zeros(self.schema.width)
@@ -206,21 +254,11 @@ class ControlLoop:
     def _spec_of(ctrl: Controller) -> dict[str, Any]:
         return {"name": ctrl.name, "gains": ctrl.gains.model_dump()}
 
-    def _build_reference(self, spec: dict[str, Any]) -> tuple[Reference, dict[str, Any]]:
-        if not isinstance(spec, dict):
-            raise LoopCommandError("invalid", "reference must be an object", "reference")
-        try:
-            parsed = parse_reference_spec(spec)
-        except ValidationError as exc:
-            first = exc.errors()[0]
-            if first.get("type") in ("union_tag_invalid", "union_tag_not_found"):
-                raise LoopCommandError("not_found", first["msg"], "kind") from exc
-            raise _validation_error(exc, "reference") from exc
-        try:
-            ref = parsed.build(self.model, loop_rate_hz=self.rate_hz)
-        except Exception as exc:
-            raise _validation_error(exc, "reference") from exc
-        return ref, parsed.model_dump()
+    def _build_reference(
+        self, spec: dict[str, Any], controller: Controller | None = None
+    ) -> tuple[Reference, dict[str, Any]]:
+        ctrl = controller or self._controller
+        return build_reference(self.model, self.rate_hz, spec, ctrl, self.delay_s)
 
     # --- commands (any thread) -----------------------------------------------------------
     def _submit(self, apply: Callable[[], Any], timeout_s: float = 2.0) -> Any:
@@ -239,17 +277,26 @@ class ControlLoop:
         return box.get("result")
 
     def set_controller(self, name: str, gains: dict[str, Any] | None = None) -> dict[str, Any]:
-        """Choose a controller; while running the switch is bumpless."""
-        return self.install_controller(self._build_controller(name, gains or {}))
+        """Choose a controller; while running the switch is bumpless. A reference shaped on
+        the closed loop is redesigned for the new controller and swapped with it."""
+        new = self._build_controller(name, gains or {})
+        spec = self._reference_spec
+        reference = self._build_reference(spec, new) if follows_the_controller(spec) else None
+        return self.install_controller(new, reference)
 
-    def install_controller(self, new: Controller) -> dict[str, Any]:
-        """Switch to a prebuilt controller (designed on this loop's model, rate and delay)."""
+    def install_controller(
+        self, new: Controller, reference: tuple[Reference, dict[str, Any]] | None = None
+    ) -> dict[str, Any]:
+        """Switch to a prebuilt controller (designed on this loop's model, rate and delay),
+        and to a prebuilt reference with it when one is given."""
 
         def apply() -> dict[str, Any]:
             if self.supervisor.mode is Mode.RUNNING:
                 new.bumpless_from(self.estimator.measurement, self._last_ref, self._last_torque)
             self._controller = new
             self._controller_spec = self._spec_of(new)
+            if reference is not None:
+                self._reference, self._reference_spec = reference
             return dict(self._controller_spec)
 
         return self._submit(apply)
@@ -278,7 +325,10 @@ class ControlLoop:
         return self._submit(apply)
 
     def set_reference(self, spec: dict[str, Any]) -> dict[str, Any]:
-        ref, clean = self._build_reference(spec)
+        return self.install_reference(*self._build_reference(spec))
+
+    def install_reference(self, ref: Reference, clean: dict[str, Any]) -> dict[str, Any]:
+        """Switch to a prebuilt reference (``clean``: its spec as the status shows it)."""
 
         def apply() -> dict[str, Any]:
             self._reference, self._reference_spec = ref, clean

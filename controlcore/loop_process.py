@@ -33,7 +33,14 @@ from typing import Any
 from . import realtime
 from .backend import Backend
 from .controllers.base import Controller
-from .loop import ControlLoop, LoopCommandError, _validation_error, build_controller
+from .loop import (
+    ControlLoop,
+    LoopCommandError,
+    _validation_error,
+    build_controller,
+    build_reference,
+    follows_the_controller,
+)
 from .loop_handle import LoopStatus
 from .loop_stats import LoopStats
 from .model import FlexLinkModel
@@ -47,7 +54,7 @@ __all__ = ["LoopProcess"]
 _CTX = mp.get_context("spawn")  # fork is unsafe beside uvicorn's and viser's threads
 _READ_ONLY = frozenset({"status"})  # the calls that change nothing in the loop
 _CHILD_METHODS = frozenset(
-    {"install_controller", "set_reference", "run", "stop", "estop", "reset", "status"}
+    {"install_controller", "install_reference", "run", "stop", "estop", "reset", "status"}
 )
 _MODEL_TOKEN = "design-model"
 
@@ -92,6 +99,7 @@ def _ready_info(loop: ControlLoop) -> dict[str, Any]:
         "rate_hz": loop.rate_hz,
         "delay_s": loop.delay_s,
         "controller": loop.status(timing=False).controller,
+        "reference": loop.status(timing=False).reference,
     }
 
 
@@ -198,6 +206,7 @@ class LoopProcess:
         self._last_status: LoopStatus | None = None
         # The controller and reference specs last applied: a new child starts with them.
         self._live: dict[str, Any] = {}
+        self._mirror: Controller
         self._dead_reason = ""
         self._request = 0
         # E-stop bypasses the pipe: the child's loop checks this flag at every cycle start.
@@ -217,7 +226,8 @@ class LoopProcess:
             name="flexlab-loop",
             daemon=True,
         )
-        proc.start()
+        with realtime.child_environment():
+            proc.start()
         child.close()
         if not parent.poll(self._timeout):
             proc.kill()
@@ -247,6 +257,7 @@ class LoopProcess:
         self.model = FlexLinkModel(FlexLinkParams.from_dict(info["params"]), info["n_modes"])
         spec = info["controller"]
         self._mirror = self._design(spec["name"], spec["gains"])
+        self._live = {"controller": spec, "reference": info["reference"]}
 
     def _design(self, name: str, gains: dict[str, Any]) -> Controller:
         return build_controller(self.model, self.dt, name, gains, self.delay_s)
@@ -314,10 +325,17 @@ class LoopProcess:
     # --- the LoopHandle commands ---------------------------------------------------------
     def set_controller(self, name: str, gains: dict[str, Any] | None = None) -> dict[str, Any]:
         ctrl = self._design(name, gains or {})  # the slow part, here and not in the child
-        result = self._call("install_controller", ctrl)
+        spec = self._live["reference"]
+        reference = self._reference(spec, ctrl) if follows_the_controller(spec) else None
+        result = self._call("install_controller", ctrl, reference)
         self._mirror = ctrl
         self._live["controller"] = result
+        if reference is not None:
+            self._live["reference"] = reference[1]
         return result
+
+    def _reference(self, spec: dict[str, Any], ctrl: Controller) -> tuple[Any, dict[str, Any]]:
+        return build_reference(self.model, self.rate_hz, spec, ctrl, self.delay_s)
 
     def set_gains(self, gains: dict[str, Any]) -> dict[str, Any]:
         if not isinstance(gains, dict):
@@ -337,7 +355,8 @@ class LoopProcess:
         return result
 
     def set_reference(self, spec: dict[str, Any]) -> dict[str, Any]:
-        result = self._call("set_reference", spec)
+        ref, clean = self._reference(spec, self._mirror)  # built here, shipped prebuilt
+        result = self._call("install_reference", ref, clean)
         self._live["reference"] = result
         return result
 

@@ -11,23 +11,26 @@
 - ``setup_loop_process(cpu)``: in the loop's process — affinity, priority, switch interval;
   ``setup_loop_thread(s)``: the switch interval for a loop thread inside a server.
 - ``freeze_heap()``: after start-up, move every object out of the collector's sight.
+- ``child_environment()``: one BLAS thread in a loop process.
 """
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import gc
 import os
 import sys
 import tempfile
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 __all__ = [
     "CpuClaim",
     "SWITCH_INTERVAL_S",
+    "child_environment",
     "claim_cpu",
     "cpu_lock_dir",
     "freeze_heap",
@@ -121,6 +124,27 @@ def keep_caller_off(cpu: int) -> Callable[[], None]:
             os.sched_setaffinity(0, before)
 
     return undo
+
+
+#: Environment of a loop process: one BLAS/OpenMP thread. Its matrices are tiny, and on a
+#: loaded machine a BLAS thread pool made them ~20× slower (H6 measured 1.9 → 41 ms).
+_CHILD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+@contextlib.contextmanager
+def child_environment() -> Iterator[None]:
+    """Around starting a loop process: it inherits ``_CHILD_ENV`` (numpy reads it at import,
+    which in a spawned child happens before any of its code runs)."""
+    saved = {k: os.environ.get(k) for k in _CHILD_ENV}
+    os.environ.update(_CHILD_ENV)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def setup_loop_process(cpu: int | None) -> None:

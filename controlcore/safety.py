@@ -26,13 +26,12 @@ Every transition is recorded with its time and reason.
 from __future__ import annotations
 
 import collections
-import enum
 import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .signals import Measurement, RefSample
+from .signals import Measurement, Mode, RefSample
 
 __all__ = [
     "Mode",
@@ -42,13 +41,6 @@ __all__ = [
     "ThermalModel",
     "Transition",
 ]
-
-
-class Mode(enum.IntEnum):
-    IDLE = 0
-    RUNNING = 1
-    FAULT = 2
-    ESTOP = 3
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ import numpy.typing as npt
 
 __all__ = [
     "DeviceStatus",
+    "Mode",
     "Reading",
     "Measurement",
     "RefSample",
@@ -28,6 +29,15 @@ __all__ = [
 ]
 
 FloatArray = npt.NDArray[np.float64]
+
+
+class Mode(enum.IntEnum):
+    """Supervisor mode; its code is the ``mode`` column of every sample (see ``safety``)."""
+
+    IDLE = 0
+    RUNNING = 1
+    FAULT = 2
+    ESTOP = 3
 
 
 class DeviceStatus(enum.IntFlag):
@@ -136,7 +146,7 @@ _TAIL = (
     Signal("torque_requested", "N m", "command", "torque the controller asked for"),
     Signal("reference", "rad", "command", "reference hub angle"),
     Signal("reference_rate", "rad/s", "command", "reference hub rate"),
-    Signal("mode", "1", "status", "supervisor mode code (0 IDLE, 1 RUNNING, 2 FAULT, 3 ESTOP)"),
+    Signal("mode", "1", "status", "supervisor mode code (to_json's mode_names)"),
     Signal("exec_time", "s", "timing", "compute time of the cycle, read to publish"),
     Signal("period_error", "s", "timing", "cycle start minus its deadline"),
 )
@@ -190,6 +200,7 @@ class SampleSchema:
             "n_modal": self.n_modal,
             "modes": list(self.names[self.modal_slice]),
             "strains": list(self.names[self.strain_slice]),
+            "mode_names": [m.name for m in Mode],  # index = the mode column's code
         }
 
     def __eq__(self, other: object) -> bool:

@@ -542,3 +542,33 @@ def test_process_validates_and_designs_in_the_parent() -> None:
         assert proc.status().reason == "run complete"
     finally:
         proc.shutdown()
+
+
+def test_a_closed_loop_shaper_is_redesigned_with_the_controller() -> None:
+    from controlcore.references import parse_reference_spec
+
+    loop = _virtual_loop()
+    shaped = {"kind": "step", "amplitude": 1.0, "shaper": "zv"}
+    loop.set_reference(shaped)
+    under_pd = loop._reference.shaper
+    loop.set_controller("lqr", {})
+    under_lqr = loop._reference.shaper
+    # The same design, made independently from the spec and the controller now running.
+    expected = (
+        parse_reference_spec(shaped)
+        .build(loop.model, loop_rate_hz=1000.0, controller=loop.controller, delay_s=0.0)
+        .shaper
+    )
+    assert under_lqr.omega == pytest.approx(expected.omega, rel=1e-12)
+    assert under_lqr.omega != pytest.approx(under_pd.omega, rel=1e-3)
+    # A shaper at a given frequency and damping does not follow the controller.
+    loop.set_reference({**shaped, "shaper_frequency_hz": 12.0, "shaper_damping": 0.05})
+    fixed = loop._reference.shaper.omega
+    loop.set_controller("joint_pd", {})
+    assert loop._reference.shaper.omega == fixed == pytest.approx(2 * math.pi * 12.0)
+
+
+def test_max_stall_setting_overrides_only_the_stall_limit() -> None:
+    loop = ControlLoop(SimRig(clock="virtual"), virtual_time=True, max_stall_s=0.25)
+    assert loop.limits.max_stall_s == 0.25
+    assert loop.limits.torque_limit_nm == loop.backend.capabilities.torque_limit_nm

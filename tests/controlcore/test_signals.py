@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from controlcore.signals import SampleLayout, SampleSchema, Signal
+from controlcore import safety
+from controlcore.signals import Mode, SampleLayout, SampleSchema, Signal
 
 
 def test_schema_names_units_and_slices() -> None:
@@ -38,6 +39,9 @@ def test_schema_json_is_plain_and_complete() -> None:
     assert j["modes"] == ["q_0", "q_1", "q_2"] and j["strains"] == ["strain_0", "strain_1"]
     assert [c["name"] for c in j["columns"]] == list(s.names)
     assert set(j["columns"][0]) == {"name", "unit", "kind", "description"}
+    assert j["mode_names"] == ["IDLE", "RUNNING", "FAULT", "ESTOP"]
+    assert [Mode[n] for n in j["mode_names"]] == [0, 1, 2, 3]  # safety's codes, by index
+    assert safety.Mode is Mode
 
 
 def test_row_to_dict_and_equality() -> None:
