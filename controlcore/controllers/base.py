@@ -151,12 +151,13 @@ class TransferOffset:
     ``time_constant`` T [s], so the output moves smoothly onto the new law. Real-time safe.
     """
 
-    __slots__ = ("value", "_decay")
+    __slots__ = ("value", "_decay", "_dt", "_tc")
 
     def __init__(self, dt: float, time_constant: float = 0.2) -> None:
         if not (time_constant > 0 and math.isfinite(time_constant)):
             raise ValueError(f"time_constant must be finite and > 0 s, got {time_constant}")
         self._decay = math.exp(-dt / time_constant)
+        self._dt, self._tc = dt, time_constant
         self.value = 0.0  # [N m]
 
     def arm(self, delta: float) -> None:
@@ -165,11 +166,12 @@ class TransferOffset:
     def clear(self) -> None:
         self.value = 0.0
 
-    def next(self) -> float:
-        """Offset [N m] for this cycle; decays for the next one."""
+    def next(self, h: float | None = None) -> float:
+        """Offset [N m] for this cycle; decays for the next one over ``h`` [s] (None: dt)."""
         v = self.value
         if v != 0.0:
-            self.value = v * self._decay if abs(v) > 1e-12 else 0.0
+            decay = self._decay if h is None or h == self._dt else math.exp(-h / self._tc)
+            self.value = v * decay if abs(v) > 1e-12 else 0.0
         return v
 
 

@@ -10,6 +10,7 @@ kd = 0.6 N·m·s/rad) give about the same rigid-body bandwidth as the passivity 
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar
 
 import numpy as np
@@ -42,6 +43,7 @@ class JointPD(Controller):
         self._kd = g.kd
 
     def reset(self) -> None:
+        self._t_prev = math.nan
         self._offset = TransferOffset(self.dt)
 
     def law(self, m: Measurement, ref: RefSample) -> float:
@@ -50,7 +52,7 @@ class JointPD(Controller):
 
     def update(self, m: Measurement, ref: RefSample) -> float:
         """Torque [N m]. Real-time path."""
-        return self.law(m, ref) + self._offset.next()
+        return self.law(m, ref) + self._offset.next(self._interval(m.t))
 
     def bumpless_from(self, m: Measurement, ref: RefSample, torque: float) -> None:
         """Start from ``torque`` and decay onto the PD law (time constant 0.2 s)."""

@@ -191,7 +191,7 @@ class LQR(Controller):
         h = self._interval(m.t)
         obs = self._observer
         x = obs.correct(m)
-        raw = self._law(obs.land(), ref) + self._offset.next()
+        raw = self._law(obs.land(), ref) + self._offset.next(h)
         lim = self._limit
         tau = lim if raw > lim else (-lim if raw < -lim else raw)
         err = x[0] - ref.value

@@ -312,7 +312,7 @@ class PassivityPID(Controller):
             fa, fb = (self._fa, self._fb) if h == self.dt else self._tustin(h)
             v = fa * self._v + fb * (y - self._y_prev)
         self._v, self._y_prev = v, y
-        raw = self._law(ref, y, v) + self._offset.next()
+        raw = self._law(ref, y, v) + self._offset.next(h)
         self._ff_advance(ref, h)
         lim = self._limit
         tau = lim if raw > lim else (-lim if raw < -lim else raw)

@@ -193,7 +193,7 @@ class StrainFeedback(Controller):
         h = self._interval(m.t)
         if obs is not None:
             obs.correct(m)
-        tau = self.law(m, ref) + self._offset.next()
+        tau = self.law(m, ref) + self._offset.next(h)
         if self._integral:
             sigma = self._curv_per_strain * float(m.strains[self._j])
             self._z += m.hub_rate * sigma * h

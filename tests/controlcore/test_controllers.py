@@ -601,3 +601,63 @@ def test_integrators_integrate_over_the_measured_interval(design: FlexLinkModel)
     assert pid._integral == pytest.approx(expected, rel=1e-9)  # type: ignore[attr-defined]
     # The LQR integrates its filtered angle, which converges onto the constant reading.
     assert lqr._z == pytest.approx(-0.1 * 0.5, rel=0.05)  # type: ignore[attr-defined]
+
+
+def test_controllers_take_the_rigs_delay_and_refuse_an_impossible_one(
+    design: FlexLinkModel,
+) -> None:
+    for name in NAMES:
+        ctrl = make_controller(name, model=design, delay_s=0.0015)
+        assert ctrl.delay_s == 0.0015
+        cls = controller_classes()[name]
+        assert cls(design, 1e-3, cls.Gains(), delay_s=0.002).delay_s == 0.002
+        for bad in (-1e-3, math.nan, 0.5):
+            with pytest.raises(ValueError, match="delay_s"):
+                make_controller(name, model=design, delay_s=bad)
+    # the delay reaches the observer: its delay line holds ⌈d/dt⌉ commands
+    obs = make_controller("strain_feedback", model=design, delay_s=0.0015)._observer  # type: ignore[attr-defined]
+    assert obs.n_line == 2 and obs.delay_s == 0.0015
+
+
+def test_presets_are_full_gain_sets_in_the_schema() -> None:
+    from controlcore.controllers import preset_gains
+
+    schemas = gain_schemas()
+    for name in ("strain_feedback", "passivity_pid"):
+        presets = schemas[name]["presets"]
+        assert presets["robust"] == schemas[name]["defaults"]
+        assert presets["paper"]["estimate"] == "filtered"
+        assert set(presets["paper"]) == set(schemas[name]["defaults"])
+    assert preset_gains("strain_feedback", "paper")["kv"] == 1.2
+    with pytest.raises(KeyError, match="paper"):
+        preset_gains("joint_pd", "paper")
+
+
+def test_a_gain_change_keeps_the_observers_running_estimate(design: FlexLinkModel) -> None:
+    """prepare_gains redesigns the Kalman filter on a shadow copy; the commit must carry on
+    from the estimate the loop kept updating meanwhile (same state object, same values)."""
+    ctrl = make_controller("strain_feedback", model=design, delay_s=0.001)
+    m = Measurement(
+        strains=np.array([1e-4, -5e-5, 2e-5]), modal=np.zeros(3), modal_rate=np.zeros(3)
+    )
+    for k in range(50):
+        m.t, m.hub_angle = k * 1e-3, 0.3 + 1e-3 * k
+        ctrl.update(m, RefSample(0.5))
+    commit = ctrl.prepare_gains(observer_torque_noise=0.05, kv=1.0)
+    m.t, m.hub_angle = 50e-3, 0.35
+    ctrl.update(m, RefSample(0.5))  # the loop runs on before the commit
+    state = ctrl._observer.state  # type: ignore[attr-defined]
+    before = state.xbar.copy()
+    commit()
+    assert ctrl._observer.state is state  # type: ignore[attr-defined]
+    np.testing.assert_array_equal(ctrl._observer.state.xbar, before)  # type: ignore[attr-defined]
+    assert ctrl.gains.kv == 1.0  # type: ignore[attr-defined]
+
+
+def test_the_transfer_offset_decays_over_the_measured_interval() -> None:
+    from controlcore.controllers import TransferOffset
+
+    off = TransferOffset(1e-3, 0.2)
+    off.arm(1.0)
+    off.next(0.1)  # a reading 100 ms late: the offset decays by exp(-0.5), not exp(-0.005)
+    assert off.next() == pytest.approx(math.exp(-0.5), rel=1e-12)
