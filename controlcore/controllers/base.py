@@ -27,7 +27,6 @@ from __future__ import annotations
 import abc
 import copy
 import math
-from collections.abc import Callable
 from typing import Any, ClassVar
 
 from pydantic import BaseModel, ConfigDict
@@ -40,6 +39,7 @@ __all__ = [
     "Gains",
     "Controller",
     "TransferOffset",
+    "GainCommit",
     "register",
     "make_controller",
     "controller_classes",
@@ -83,13 +83,13 @@ class Controller(abc.ABC):
         self.prepare_gains(**changes)()
         return self.gains
 
-    def prepare_gains(self, **changes: Any) -> Callable[[], None]:
+    def prepare_gains(self, **changes: Any) -> GainCommit:
         """Validate new gains and precompute what depends on them, outside the loop.
 
-        Returns a cheap ``commit()`` for the loop thread. The design work (``_apply_gains``,
-        which may solve Riccati equations for milliseconds) runs here on a shallow copy; the
-        commit only rebinds the attributes that ``_apply_gains`` rebound, so internal states
-        the loop updated meanwhile are kept.
+        Returns a cheap ``commit()`` for the loop thread (a ``GainCommit``). The design work
+        (``_apply_gains``, which may solve Riccati equations for milliseconds) runs here on a
+        shallow copy; the commit only rebinds the attributes that ``_apply_gains`` rebound, so
+        internal states the loop updated meanwhile are kept.
         """
         merged = {**self.gains.model_dump(), **changes}
         gains = self.Gains.model_validate(merged)
@@ -100,11 +100,20 @@ class Controller(abc.ABC):
         after = vars(shadow)
         updates = {k: v for k, v in after.items() if k not in before or before[k] is not v}
         updates["gains"] = gains
+        return GainCommit(updates, self)
 
-        def commit() -> None:
-            self.__dict__.update(updates)
+    def apply_updates(self, updates: dict[str, Any]) -> None:
+        """Rebind the attributes of a prepared gain change (cycle boundary, loop thread).
 
-        return commit
+        A redesigned estimator (anything with ``adopt_state``, e.g. the delay observer) takes
+        over the running state of the one it replaces, so the estimate carries on even when
+        the design was made on another copy of the controller (another process).
+        """
+        for key, new in updates.items():
+            adopt = getattr(new, "adopt_state", None)
+            if adopt is not None:
+                adopt(self.__dict__.get(key))
+        self.__dict__.update(updates)
 
     def _apply_gains(self) -> None:  # noqa: B027 - optional hook
         """Recompute derived coefficients after a gain change (not on the real-time path)."""
@@ -141,6 +150,33 @@ class Controller(abc.ABC):
         self._t_prev = t
         h = t - prev
         return h if 0.0 < h < 1.0 else self.dt
+
+
+class GainCommit:
+    """A prepared gain change: ``updates`` (attribute → new value, picklable) and, called, the
+    commit onto the controller it was prepared for. ``apply_to(controller)`` commits onto
+    another copy (the loop process's child): pickling keeps ``updates`` only."""
+
+    __slots__ = ("updates", "_target")
+
+    def __init__(self, updates: dict[str, Any], target: Controller | None = None) -> None:
+        self.updates = updates
+        self._target = target
+
+    def __call__(self) -> None:
+        if self._target is None:
+            raise RuntimeError("this GainCommit was unpickled: use apply_to(controller)")
+        self._target.apply_updates(self.updates)
+
+    def apply_to(self, controller: Controller) -> None:
+        controller.apply_updates(self.updates)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"updates": self.updates}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.updates = state["updates"]
+        self._target = None
 
 
 class TransferOffset:

@@ -661,3 +661,30 @@ def test_the_transfer_offset_decays_over_the_measured_interval() -> None:
     off.arm(1.0)
     off.next(0.1)  # a reading 100 ms late: the offset decays by exp(-0.5), not exp(-0.005)
     assert off.next() == pytest.approx(math.exp(-0.5), rel=1e-12)
+
+
+def test_a_pickled_gain_commit_applies_to_another_copy_and_keeps_its_estimate(
+    design: FlexLinkModel,
+) -> None:
+    """LoopProcess designs a gain change on the parent's mirror and ships ``updates`` to the
+    child: applied there, the redesigned observer continues from the child's running estimate,
+    not from the idle mirror's."""
+    import pickle
+
+    child = make_controller("strain_feedback", model=design, delay_s=0.001)
+    mirror = make_controller("strain_feedback", model=design, delay_s=0.001)
+    m = Measurement(
+        strains=np.array([1e-4, -5e-5, 2e-5]), modal=np.zeros(3), modal_rate=np.zeros(3)
+    )
+    for k in range(50):
+        m.t, m.hub_angle = k * 1e-3, 0.3 + 1e-3 * k
+        child.update(m, RefSample(0.5))
+    shipped = pickle.loads(pickle.dumps(mirror.prepare_gains(kv=1.0)))
+    state = child._observer.state  # type: ignore[attr-defined]
+    before = state.xbar.copy()
+    with pytest.raises(RuntimeError, match="apply_to"):
+        shipped()
+    shipped.apply_to(child)
+    assert child.gains.kv == 1.0  # type: ignore[attr-defined]
+    assert child._observer.state is state and state.primed  # type: ignore[attr-defined]
+    np.testing.assert_array_equal(state.xbar, before)
