@@ -23,7 +23,9 @@ Two clocks, one cycle function:
 from __future__ import annotations
 
 import collections
+import copy
 import dataclasses
+import json
 import math
 import threading
 import time
@@ -49,6 +51,7 @@ from .signals import Measurement, Reading, RefSample, SampleSchema
 __all__ = [
     "ControlLoop",
     "LoopCommandError",
+    "ControllerDesigns",
     "build_controller",
     "build_reference",
     "design_model",
@@ -106,6 +109,35 @@ def build_controller(
         return choice.build(model, dt, delay_s=delay_s)
     except Exception as exc:  # a design failure (e.g. no stabilising solution)
         raise _validation_error(exc, "gains") from exc
+
+
+class ControllerDesigns:
+    """Controllers designed for one model, period and delay, kept by (name, gains): switching
+    back to a law already designed costs a copy (~0.1 ms), not a design (an LQR with its
+    Kalman filter: ~20 ms). Each ``build`` returns a fresh instance in its reset state."""
+
+    def __init__(self, model: FlexLinkModel, dt: float, delay_s: float, size: int = 16) -> None:
+        self.model, self.dt, self.delay_s, self.size = model, dt, delay_s, size
+        self._protos: collections.OrderedDict[tuple[str, str], Controller] = (
+            collections.OrderedDict()
+        )
+
+    def build(self, name: str, gains: dict[str, Any]) -> Controller:
+        try:
+            key: tuple[str, str] | None = (str(name), json.dumps(gains, sort_keys=True))
+        except (TypeError, ValueError):
+            key = None  # not JSON: let validation name the problem, keep nothing
+        proto = self._protos.get(key) if key is not None else None
+        if proto is None:
+            proto = build_controller(self.model, self.dt, name, gains, self.delay_s)
+            if key is not None:
+                self._protos[key] = proto
+                while len(self._protos) > self.size:
+                    self._protos.popitem(last=False)
+        elif key is not None:
+            self._protos.move_to_end(key)
+        # The prototype is never run; a deep copy shares only the (read-only) design model.
+        return copy.deepcopy(proto, {id(self.model): self.model})
 
 
 def build_reference(
@@ -197,6 +229,7 @@ class ControlLoop:
             backend.configure()
         caps = backend.capabilities
         self.model = model or design_model(backend)
+        self._designs = ControllerDesigns(self.model, self.dt, self.delay_s)
         self.estimator = Estimator(self.model, self.dt)
         self.schema = SampleSchema(caps.n_gauges, self.estimator.n_modal)
         self.ring = SampleRing(
@@ -248,7 +281,7 @@ class ControlLoop:
         return self.backend.capabilities.transport_delay_s
 
     def _build_controller(self, name: str, gains: dict[str, Any]) -> Controller:
-        return build_controller(self.model, self.dt, name, gains, self.delay_s)
+        return self._designs.build(name, gains)
 
     @staticmethod
     def _spec_of(ctrl: Controller) -> dict[str, Any]:
@@ -431,9 +464,9 @@ class ControlLoop:
                 raise LoopCommandError("invalid", "the new backend has another number of gauges")
             model = FlexLinkModel(backend.params or self.model.params, self.model.n_modes)
             estimator = Estimator(model, self.dt)
-            spec = self._controller_spec
-            controller = build_controller(
-                model, self.dt, spec["name"], spec["gains"], backend.capabilities.transport_delay_s
+            designs = ControllerDesigns(model, self.dt, backend.capabilities.transport_delay_s)
+            controller = designs.build(
+                self._controller_spec["name"], self._controller_spec["gains"]
             )
         except BaseException:
             backend.close()
@@ -444,7 +477,7 @@ class ControlLoop:
                 raise LoopCommandError("conflict", "cannot change the rig while running")
             old = self.backend
             self.backend, self.model, self.estimator = backend, model, estimator
-            self._controller = controller
+            self._designs, self._controller = designs, controller
             self._last_reading_t = None
             return old
 

@@ -34,10 +34,10 @@ from . import realtime
 from .backend import Backend
 from .controllers.base import Controller
 from .loop import (
+    ControllerDesigns,
     ControlLoop,
     LoopCommandError,
     _validation_error,
-    build_controller,
     build_reference,
     follows_the_controller,
 )
@@ -255,12 +255,13 @@ class LoopProcess:
         self.dt = 1.0 / self.rate_hz
         self.delay_s = float(info["delay_s"])
         self.model = FlexLinkModel(FlexLinkParams.from_dict(info["params"]), info["n_modes"])
+        self._designs = ControllerDesigns(self.model, self.dt, self.delay_s)
         spec = info["controller"]
         self._mirror = self._design(spec["name"], spec["gains"])
         self._live = {"controller": spec, "reference": info["reference"]}
 
     def _design(self, name: str, gains: dict[str, Any]) -> Controller:
-        return build_controller(self.model, self.dt, name, gains, self.delay_s)
+        return self._designs.build(name, gains)
 
     @property
     def layout(self) -> SampleSchema:

@@ -572,3 +572,24 @@ def test_max_stall_setting_overrides_only_the_stall_limit() -> None:
     loop = ControlLoop(SimRig(clock="virtual"), virtual_time=True, max_stall_s=0.25)
     assert loop.limits.max_stall_s == 0.25
     assert loop.limits.torque_limit_nm == loop.backend.capabilities.torque_limit_nm
+
+
+def test_a_repeated_switch_copies_the_design_and_starts_fresh() -> None:
+    from controlcore.loop import ControllerDesigns
+    from controlcore.model import FlexLinkModel
+    from controlcore.signals import Measurement, RefSample
+
+    model = FlexLinkModel(n_modes=3)
+    designs = ControllerDesigns(model, 1e-3, 1e-3)
+    a = designs.build("lqr", {"q_theta": 9.0})
+    m = Measurement(strains=np.zeros(3), modal=np.zeros(3), modal_rate=np.zeros(3))
+    m.hub_angle = 0.3
+    first = [a.update(m, RefSample(0.5)) for _ in range(20)]
+    b = designs.build("lqr", {"q_theta": 9.0})  # from the cache
+    assert b is not a and b.model is model and b.delay_s == 1e-3
+    assert np.array_equal(b._K, a._K) and b._K is not a._K
+    # Fresh states: the copy answers the same sequence the first instance did from reset.
+    assert [b.update(m, RefSample(0.5)) for _ in range(20)] == first
+    with pytest.raises(LoopCommandError) as e:
+        designs.build("lqr", {"q_theta": -9.0})
+    assert e.value.field == "gains.q_theta"
