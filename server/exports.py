@@ -158,9 +158,26 @@ def csv_header(run: RunData) -> str:
 def _csv_parts(run: RunData, out: IO[bytes]) -> Iterator[None]:
     out.write(csv_header(run).encode())
     yield
-    for lines in run.iter_lines():
-        out.write(("\n".join(lines) + "\n").encode())
-        yield
+    if not run.final:  # a growing file: whole lines only, as parsed
+        for lines in run.iter_lines():
+            out.write(("\n".join(lines) + "\n").encode())
+            yield
+        return
+    # A closed file: its bytes as they are, up to the last complete line (memory: one block).
+    with open(run.csv_path, "rb") as f:
+        end = f.seek(0, 2)
+        f.seek(max(run.data_offset, end - _BLOCK))
+        tail = f.read()
+        end -= len(tail) - (tail.rfind(b"\n") + 1)
+        f.seek(run.data_offset)
+        left = max(0, end - run.data_offset)
+        while left > 0:
+            block = f.read(min(_BLOCK * 16, left))
+            if not block:
+                break
+            left -= len(block)
+            out.write(block)
+            yield
 
 
 def iter_csv(run: RunData) -> Iterator[bytes]:
@@ -303,19 +320,19 @@ def _mcap_parts(run: RunData, out: IO[bytes]) -> Iterator[None]:
         log = _ns(wall0 + (t_s or 0.0))
         w.add_message(events, log, json.dumps(body).encode(), log, seq)
 
-    names = run.fields
-    keys = [json.dumps(n) for n in names]
+    # The CSV's own text of each number goes into the message, so it holds exactly the
+    # recorded float; "nan"/"inf" (the only tokens with an "n") become null.
+    template = "{" + ",".join(f"{json.dumps(n)}:%s" for n in run.fields) + "}"
     i_t = run.col("t")
     row = 0
     t_first: float | None = None
     for lines in run.iter_lines():
         for line in lines:
             cells = line.split(",")
-            # The CSV's own text of each number: the message holds exactly the recorded float.
-            body = ",".join(
-                f"{k}:{'null' if c in _NONFINITE else c}" for k, c in zip(keys, cells, strict=True)
-            )
-            t = float(cells[i_t])
+            if "n" in line:
+                cells = ["null" if c in _NONFINITE else c for c in cells]
+            body = template % tuple(cells)
+            t = float(cells[i_t]) if cells[i_t] != "null" else (t_first or 0.0)
             if t_first is None:
                 t_first = t
             t_s = t - t_first
@@ -323,7 +340,7 @@ def _mcap_parts(run: RunData, out: IO[bytes]) -> Iterator[None]:
                 event_message(pending[k_event], k_event)
                 k_event += 1
             log = _ns(wall0 + t_s)
-            w.add_message(samples, log, ("{" + body + "}").encode(), log, row)
+            w.add_message(samples, log, body.encode(), log, row)
             row += 1
         yield
     for e in pending[k_event:] + unplaced:

@@ -13,10 +13,12 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from recorded_runs import SCHEMA, RunSpec, client_for, write_runs
+from recorded_runs import SCHEMA, RunSpec, client_for, make_recorder, simulated_rows, write_runs
 from server_harness import LiveServer
 
-from server.exports import EVENTS_TOPIC, SAMPLES_TOPIC, write_export
+from server.envelopes import ensure_sidecar, envelope
+from server.exports import EVENTS_TOPIC, SAMPLES_TOPIC, iter_csv, iter_mcap, write_export
+from server.run_data import open_run
 
 GAIN_ROW = 600  # row index of the recorded live gain change
 
@@ -324,3 +326,38 @@ def test_real_server_run_exports_compare_and_plot(live: LiveServer, operator: ht
     )
     assert env.status_code == 200, env.text
     assert env.json()["decimated"] and len(env.json()["t"]) <= 100
+
+
+def test_a_run_still_recording_exports_what_is_on_disk(tmp_path: Path) -> None:
+    """No sidecar for a growing file; the CSV, the envelope and the MCAP hold the rows written
+    so far, and a half-written last line is left out."""
+    rec = make_recorder(tmp_path)
+    rows = simulated_rows(RunSpec(kp=2.0, kd=0.7, duration=0.5))
+    meta = {"controller": {"name": "joint_pd", "gains": {"kp": 2.0, "kd": 0.7}}}
+    if hasattr(rec, "open"):
+        run_id = rec.open(meta)
+        rec.started(0)
+    else:
+        run_id = rec.start({**meta, "start_seq": 0})
+    rows[10, SCHEMA.index["root_moment"]] = np.nan  # a non-finite value travels as null
+    rec.append(rows[:300], 0)
+    path = tmp_path / f"run-{run_id:06d}"
+    with open(path / "samples.csv", "a") as f:
+        f.write("0.301,0.1,")  # a row cut mid-way by the writer
+    run = open_run(path)
+    assert not run.final and ensure_sidecar(run) is None
+    text = b"".join(iter_csv(run)).decode()
+    got = np.loadtxt(io.StringIO(text), delimiter=",", skiprows=1)
+    whole_lines = (path / "samples.csv").read_text().splitlines()[1:-1]  # header, cut row
+    recorded = np.loadtxt(whole_lines, delimiter=",")
+    np.testing.assert_array_equal(got, recorded)  # NaN equals NaN here
+    assert got.shape[0] == 300 and np.isnan(got[10, SCHEMA.index["root_moment"]])
+    env = envelope(run, ["tip_angle"], px=1000)
+    assert not env.decimated and env.n_rows == 300
+    np.testing.assert_array_equal(
+        env.traces["tip_angle"]["values"], got[:, SCHEMA.index["tip_angle"]]
+    )
+    samples = [json.loads(m.data) for m in read_mcap(b"".join(iter_mcap(run)))["samples"]]
+    assert len(samples) == 300 and samples[10]["root_moment"] is None
+    assert samples[11]["root_moment"] == got[11, SCHEMA.index["root_moment"]]
+    assert not (path / "samples.columns.npy").exists()
