@@ -214,6 +214,7 @@ def _switch_storm(seconds: float, switch_hz: float) -> None:
         loop.set_controller("lqr", {})
         loop.set_reference({"kind": "sine", "amplitude": 0.3, "frequency_hz": 0.5})
         loop.run()
+        print(f"loop CPU: {loop.status().realtime}")
         results = {}
         for label, storm in (("no commands", False), (f"{switch_hz:g} switches/s", True)):
             start = loop._stats.ring.seq

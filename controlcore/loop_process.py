@@ -406,17 +406,20 @@ class LoopProcess:
         stats = self._stats
         timing = stats.summary(self.rate_hz) if stats is not None else {}
         if not self.alive:
-            reason = self._note_death()
-            last = self._last_status or LoopStatus(alive=False, mode="FAULT", reason=reason)
-            return dataclasses.replace(
-                last, alive=False, mode="FAULT", reason=reason, timing=timing, realtime_factor=0.0
-            )
+            return self._dead_status(timing)
         # Asking the child costs its loop thread the GIL for a while; ask only when the status
         # version (commands applied + transitions, published every cycle) says it changed.
         version = stats.version() if stats is not None else -1
         cached = self._status_cache
         if cached is None or version < 0 or cached[0] != version:
-            cached = (version, self._call("status", timing=False))
+            try:
+                cached = (version, self._call("status", timing=False, timeout_s=1.0))
+            except LoopCommandError as exc:
+                if not self.alive:
+                    return self._dead_status(timing)
+                # Alive but not answering (stopped, starved): what was last known, saying so.
+                last = self._last_status or LoopStatus(alive=True, mode="FAULT", reason="")
+                return dataclasses.replace(last, reason=exc.message, timing=timing)
             self._status_cache = cached
         latest = self.ring.latest() if self.ring is not None else None
         status = dataclasses.replace(
@@ -428,6 +431,14 @@ class LoopProcess:
         )
         self._last_status = status
         return status
+
+    def _dead_status(self, timing: dict[str, float]) -> LoopStatus:
+        """Same keys as a live status: FAULT, the death named, the rest as last seen."""
+        reason = self._note_death()
+        last = self._last_status or LoopStatus(alive=False, mode="FAULT", reason=reason)
+        return dataclasses.replace(
+            last, alive=False, mode="FAULT", reason=reason, timing=timing, realtime_factor=0.0
+        )
 
     def kill(self, reason: str) -> None:
         if self._proc is not None and self._proc.is_alive():

@@ -514,7 +514,8 @@ def test_a_dead_process_keeps_the_status_shape_and_reset_restores_what_was_live(
 
 
 def test_process_validates_and_designs_in_the_parent() -> None:
-    """A bad gain is refused without the child (stopped here), a design ships to it."""
+    """A bad gain is refused without the child (stopped here), a design ships to it, and a
+    status of a child that does not answer says so instead of raising."""
     import os
     import signal
 
@@ -530,6 +531,11 @@ def test_process_validates_and_designs_in_the_parent() -> None:
             with pytest.raises(LoopCommandError) as e:
                 proc.set_gains({"kd": -3.0})
             assert e.value.field == "gains.kd"
+            # A valid command needs the child: it times out, and status() still answers.
+            with pytest.raises(LoopCommandError, match="did not answer"):
+                proc.set_reference({"kind": "step", "amplitude": 0.2})
+            st = proc.status()
+            assert st.alive and "did not answer" in st.reason
         finally:
             os.kill(proc.pid, signal.SIGCONT)
         assert proc.set_controller("lqr", {"q_theta": 20.0})["gains"]["q_theta"] == 20.0
