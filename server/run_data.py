@@ -32,7 +32,7 @@ __all__ = [
 ]
 
 FloatArray = npt.NDArray[np.float64]
-CHUNK_ROWS = 50_000  # rows per chunk: ~8 MB of float64 at 19 columns, a few ms to parse
+CHUNK_ROWS = 20_000  # rows per chunk: ~7 MB of text, 3 MB of float64 at 19 columns
 _CHUNK_BYTES = 1 << 22
 _UNIT_IN_NAME = re.compile(r"^\s*([^\[\]]+?)\s*\[([^\[\]]*)\]\s*$")
 
