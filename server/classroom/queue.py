@@ -168,6 +168,8 @@ class ClassQueue:
         self._lecturer = token_digest(lecturer_token) if lecturer_token else None
         self.clock = clock
         self._lock = threading.RLock()
+        self._acted = threading.Condition(self._lock)  # rig actions done (``rig_safe``)
+        self._in_flight = 0  # actions handed to the timer and not yet reported done
         self._s = _State()
         self._actions: list[Action] = []
         self.version = 0
@@ -345,6 +347,8 @@ class ClassQueue:
         """The slot timer made the rig safe (run stopped, rig homed): the gap starts now."""
         with self._lock:
             s = self._s
+            self._in_flight = 0
+            self._acted.notify_all()
             if s.handover_pending:
                 s.handover_pending = False
                 if s.paused:
@@ -429,6 +433,8 @@ class ClassQueue:
                 self._changed()
                 return token or "", mine
             self._check_open(code)
+            self._await_actions()
+            now = self._tick()
             if s.slot is not None or s.waiting:
                 who = s.slot.name if s.slot is not None else None
                 held = f"the rig is held by {who!r}" if who else "people are waiting for the rig"
@@ -744,7 +750,8 @@ class ClassQueue:
             s.slot = Slot(sid, LECTURER, None, "active", now, started_at=now, last_seen=now)
             self.store.start_session(sid, now)
             self._changed()
-        self._notify()
+            self._notify()
+            self._await_actions()  # answer once the student's run is stopped
         return student
 
     def lecturer_release(self, token: str | None) -> None:
@@ -778,7 +785,23 @@ class ClassQueue:
     def take_actions(self) -> list[Action]:
         with self._lock:
             out, self._actions = self._actions, []
+            self._in_flight += len(out)
             return out
+
+    def _await_actions(self, timeout_s: float = 10.0) -> None:
+        """(Lock held.) With a slot timer, wait until it has carried out every rig action
+        due (a run stopped) — so a new holder's first run is never stopped by the previous
+        slot's end. Bounded: a rig that cannot stop in time is not waited for longer."""
+        if not self.wait_for_safe:
+            return
+        deadline = time.monotonic() + timeout_s
+        while self._actions or self._in_flight:
+            if self._actions:
+                self._notify()  # kick the timer
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            self._acted.wait(left)
 
     # --- internals (lock held) -----------------------------------------------------------
     def _tick(self) -> float:

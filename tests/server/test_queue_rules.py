@@ -3,6 +3,7 @@ clock, so the expected times are exact (no tolerance) and nothing sleeps."""
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import pytest
@@ -381,3 +382,35 @@ def test_the_gap_starts_once_the_rig_is_safe(q: ClassQueue, clock: Clock) -> Non
     assert q.next_deadline() == clock.t + CFG.handover_s
     clock.t += CFG.handover_s
     assert q.snapshot()["holder"]["name"] == "Bob"
+
+
+def test_preempt_and_a_direct_take_wait_for_the_stop(q: ClassQueue, clock: Clock) -> None:
+    """With a slot timer, preempt answers only once the student's run is stopped, and a
+    direct POST /api/lease after a slot end waits for that slot's stop: a new holder's first
+    run is never cut by the previous slot's end. A thread plays the timer."""
+    q.wait_for_safe = True
+    kicked = threading.Event()
+    q.listeners.append(kicked.set)
+    done: list[str] = []
+
+    def timer() -> None:
+        while len(done) < 2:
+            kicked.wait()
+            kicked.clear()
+            acts = q.take_actions()
+            done.extend(a.reason for a in acts)
+            if acts:
+                q.rig_safe()
+
+    t = threading.Thread(target=timer, daemon=True)
+    t.start()
+    a = q.join("Alice")
+    q.confirm(a["token"])
+    assert q.preempt(LECTURER) == "Alice"
+    assert done == ["preempted"]  # stopped before preempt answered
+    q.lecturer_release(LECTURER)
+    q.leave(a["token"])  # Alice was offered again; she leaves: nobody waits now
+    token, _ = q.acquire("Bea")
+    assert done == ["preempted", "released"]  # the lecturer's slot end was carried out first
+    assert q.operator(token) == "Bea"
+    t.join(5)
