@@ -30,6 +30,12 @@ def _virtual_loop(**rig_kw) -> ControlLoop:
     return ControlLoop(SimRig(clock="virtual", **rig_kw), virtual_time=True, ring_seconds=20)
 
 
+def _handle_members() -> set[str]:
+    from controlcore.loop_handle import LoopHandle
+
+    return {n for n in vars(LoopHandle) if not n.startswith("_")}
+
+
 def _columns(loop: ControlLoop, since: int = 0) -> dict[str, np.ndarray]:
     rows, _ = loop.ring.read_since(since)
     return {name: rows[:, k] for k, name in enumerate(loop.schema.names)}
@@ -491,6 +497,10 @@ def test_a_dead_process_keeps_the_status_shape_and_reset_restores_what_was_live(
         proc.set_reference({"kind": "step", "amplitude": 0.4})
         alive = proc.status()
         assert alive.alive and alive.mode == "IDLE"
+        thread = _virtual_loop()
+        for name in _handle_members():  # both runners offer the whole LoopHandle
+            assert hasattr(proc, name) and hasattr(thread, name), name
+        assert list(thread.status().to_dict()) == list(alive.to_dict())
         seq_before = proc.ring.seq
         os.kill(proc.pid, signal.SIGKILL)
         proc._proc.join(5.0)  # reap it: the point is what status says afterwards
