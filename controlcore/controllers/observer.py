@@ -127,12 +127,26 @@ class ObserverState:
         self.t_prev = math.nan
         self.primed = False
 
+    def __reduce__(self):
+        # The views must survive a deep copy and a pickle (the loop copies controller
+        # prototypes, LoopProcess ships them to its child): rebuild them, copy the data.
+        sizes = (self.xbar.size, self.y.size, self.line.size)
+        data = (self.xy.copy(), self.xt.copy(), self.land.copy(), self.t_prev, self.primed)
+        return (_rebuilt_state, (sizes, data))
+
     def fits(self, obs: DelayObserver) -> bool:
         return (
             self.xbar.size == obs.ns
             and self.y.size == obs.n_meas
             and self.line.size == (obs.n_line)
         )
+
+
+def _rebuilt_state(sizes: tuple[int, int, int], data: tuple) -> ObserverState:
+    st = ObserverState(*sizes)
+    xy, xt, land, st.t_prev, st.primed = data
+    st.xy[:], st.xt[:], st.land[:] = xy, xt, land
+    return st
 
 
 class DelayObserver:

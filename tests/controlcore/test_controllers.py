@@ -688,3 +688,25 @@ def test_a_pickled_gain_commit_applies_to_another_copy_and_keeps_its_estimate(
     assert child.gains.kv == 1.0  # type: ignore[attr-defined]
     assert child._observer.state is state and state.primed  # type: ignore[attr-defined]
     np.testing.assert_array_equal(state.xbar, before)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_a_copied_or_pickled_controller_runs_like_the_original(
+    design: FlexLinkModel, name: str
+) -> None:
+    """The loop deep-copies designed prototypes and LoopProcess pickles controllers to its
+    child: the copies must compute the same torques (the observer's buffers are views that a
+    naive copy would split, freezing the filter)."""
+    import copy
+    import pickle
+
+    original = make_controller(name, model=design, delay_s=0.0004)
+    copies = [copy.deepcopy(original), pickle.loads(pickle.dumps(original))]
+    m = Measurement(strains=np.zeros(3), modal=np.zeros(3), modal_rate=np.zeros(3))
+    for k in range(200):
+        m.t, m.hub_angle = k * 1e-3, 0.5 * math.sin(3.0 * k * 1e-3)
+        m.strains[:] = [1e-4 * math.sin(0.05 * k), 0.0, -2e-5]
+        m.hub_rate = 1.5 * math.cos(3.0 * k * 1e-3)
+        want = original.update(m, RefSample(1.0))
+        for c in copies:
+            assert c.update(m, RefSample(1.0)) == want, k
