@@ -30,7 +30,8 @@ with LabClient(url, token=token) as lab:
     health = lab.health()
     sim = lab.simulate(duration_s=0.2, decimate=10, fields=["t", "hub_angle"],
                        reference={"kind": "step", "amplitude": 0.1})
-    frame = next(lab.stream(decimate=50, max_frames=1))
+    frames = list(lab.stream(decimate=5, max_frames=5))
+    frame = frames[-1]
     lab.token = None  # the lecturer token is not a lease: nothing to give back
 out = {
     "has_numpy": HAS_NUMPY,
@@ -38,7 +39,7 @@ out = {
     "t": sim.signals["t"],
     "n_hub": len(sim.signals["hub_angle"]),
     "frame_rows": type(frame.samples).__name__,
-    "frame_seqs": frame.sample_seqs[:2],
+    "frame_seqs": [s for f in frames for s in f.sample_seqs],
     "hub": frame.column("hub_angle")[:1],
     "numerics_loaded": sorted(m for m in sys.modules if m.split(".")[0] in ("numpy", "scipy")),
 }
@@ -63,5 +64,5 @@ def test_client_works_with_numpy_blocked(live: LiveServer) -> None:
     assert out["n_hub"] == 20 and out["t"][0] == 0.0 and abs(out["t"][1] - 0.01) < 1e-12
     assert out["frame_rows"] == "list"
     seqs = out["frame_seqs"]
-    assert len(seqs) == 2 and seqs[1] - seqs[0] == 50
+    assert len(seqs) >= 2 and all(b - a == 5 for a, b in zip(seqs, seqs[1:], strict=False))
     assert isinstance(out["hub"][0], float)
