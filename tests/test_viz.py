@@ -412,6 +412,7 @@ def test_a_viewers_gui_changes_only_its_own_view_and_values_are_clamped(
     live: tuple[str, FastAPI], scene: BeamScene
 ) -> None:
     base, _ = live
+    wait_until(lambda: scene.viewer_prefs() == {}, 10.0, "earlier viewers released")
     a, b = Viewer(base), Viewer(base)
     try:
         ua, ub = a.gui_uuid("Deflection ×"), b.gui_uuid("Deflection ×")
@@ -419,8 +420,7 @@ def test_a_viewers_gui_changes_only_its_own_view_and_values_are_clamped(
         wait_until(lambda: len(scene.viewer_prefs()) >= 2, 10.0, "both viewers registered")
         a.send_gui(ua, 1e9)  # the attack of issue 13 item 6
         assert a.echo(ua)["value"] == 50.0  # clamped, and A is shown what is used
-        prefs = scene.viewer_prefs()
-        assert sorted(p.exaggeration for p in prefs.values()) == [1.0] * (len(prefs) - 1) + [50.0]
+        assert sorted(p.exaggeration for p in scene.viewer_prefs().values()) == [1.0, 50.0]
         a.send_gui(ua, math.nan)
         assert a.echo(ua)["value"] == 50.0  # NaN keeps the last good value
         a.send_gui(ub, 30.0)  # B's control, from A's connection: not A's to change
@@ -541,6 +541,7 @@ def test_hiding_the_ghost_hides_it_for_that_viewer_only(
     live: tuple[str, FastAPI], scene: BeamScene
 ) -> None:
     base, _ = live
+    wait_until(lambda: scene.viewer_prefs() == {}, 10.0, "earlier tests' viewers released")
     a, b = Viewer(base), Viewer(base)
     try:
         ua = a.gui_uuid("Reference ghost")
@@ -556,3 +557,15 @@ def test_hiding_the_ghost_hides_it_for_that_viewer_only(
         a.close()
         b.close()
     wait_until(lambda: scene.viewer_prefs() == {}, 10.0, "viewers released")
+
+
+def test_viewers_that_leave_at_once_leave_no_state_behind(
+    live: tuple[str, FastAPI], scene: BeamScene
+) -> None:
+    """Connect and leave before viser finished building the viewer's GUI, many times over."""
+    base, _ = live
+    wait_until(lambda: scene.viewer_prefs() == {}, 10.0, "earlier viewers released")
+    for _ in range(20):
+        Viewer(base).close()
+    wait_until(lambda: len(scene.server.get_clients()) == 0, 20.0, "viser clients released")
+    wait_until(lambda: scene.viewer_prefs() == {}, 20.0, "no view left behind")

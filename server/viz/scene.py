@@ -143,6 +143,7 @@ class BeamScene:
         self._trail = TipTrail()
         self._exaggeration = EXAGGERATION.default
         self._views: dict[int, _ClientView] = {}
+        self._gone: set[int] = set()  # clients that left before their view was registered
         self._snapshot: SceneSnapshot | None = None
         self._render_error: BaseException | None = None
         self._sent_key: tuple[Any, ...] | None = None
@@ -443,12 +444,18 @@ class BeamScene:
 
         read_controls()
         with self._lock:
+            if client.client_id in self._gone:  # it left while its GUI was being built
+                self._gone.discard(client.client_id)
+                return
             self._views[client.client_id] = view
 
     def _remove_viewer(self, client: viser.ClientHandle) -> None:
         # Its client-scoped nodes and GUI went with the connection; drop the bookkeeping.
+        # viser runs both callbacks in its thread pool: a viewer that leaves at once can be
+        # removed before it was added.
         with self._lock:
-            self._views.pop(client.client_id, None)
+            if self._views.pop(client.client_id, None) is None:
+                self._gone.add(client.client_id)
 
     def _view_changed(self, view: _ClientView) -> None:
         view.dirty = True
