@@ -171,7 +171,7 @@ def envelope(
     loop_origin = origin + float(run.meta.get("t0_s") or 0.0)  # the loop clock at row 0
     duration = float(t_all[-1] - origin) if n_all else 0.0
     lo = 0.0 if t0_s is None else float(t0_s)
-    hi = duration if t1_s is None else float(t1_s)
+    hi = max(duration, lo) if t1_s is None else float(t1_s)  # t0 past the end: an empty window
     if hi < lo:
         raise ValueError(f"t1 ({hi}) must not be before t0 ({lo})")
     # The window by binary search on the (monotonic) loop clock: only its rows are read.

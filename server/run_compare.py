@@ -53,6 +53,8 @@ def run_metrics_of(run: RunData) -> dict[str, Any]:
     names = [n for n in _SIGNALS if n in run.fields]
     cols = run.columns(names)
     rows = np.column_stack([cols[n] for n in names])
+    if rows.shape[0] < 2:  # nothing recorded (yet): nothing to measure
+        return {**dict.fromkeys(k for k, _, _ in COMPARE_ROWS), "n_samples": int(rows.shape[0])}
     m = run_metrics(RunResult.from_rows(names, rows, reference=run.reference, metrics=False))
     step = m.get("step_tip_angle") or {}
     tracking = m.get("tracking_tip_angle") or {}

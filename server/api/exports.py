@@ -204,4 +204,7 @@ def read_run_envelope(
         )  # fmt: skip
     if t0 is not None and t1 is not None and t1 < t0:
         raise LabError(422, "invalid", f"t1: {t1} is before t0 ({t0})", "t1")
-    return envelope(run, names, t0_s=t0, t1_s=t1, px=px).to_json()
+    try:
+        return envelope(run, names, t0_s=t0, t1_s=t1, px=px).to_json()
+    except ValueError as exc:  # a window the run cannot give (message names t0/t1)
+        raise LabError(422, "invalid", str(exc), "t1") from exc

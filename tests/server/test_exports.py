@@ -13,7 +13,15 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from recorded_runs import SCHEMA, RunSpec, client_for, make_recorder, simulated_rows, write_runs
+from recorded_runs import (
+    SCHEMA,
+    RunSpec,
+    client_for,
+    make_recorder,
+    record_run,
+    simulated_rows,
+    write_runs,
+)
 from server_harness import LiveServer
 
 from server.envelopes import ensure_sidecar, envelope
@@ -361,3 +369,27 @@ def test_a_run_still_recording_exports_what_is_on_disk(tmp_path: Path) -> None:
     assert len(samples) == 300 and samples[10]["root_moment"] is None
     assert samples[11]["root_moment"] == got[11, SCHEMA.index["root_moment"]]
     assert not (path / "samples.columns.npy").exists()
+
+
+def test_an_empty_run_answers_everywhere(tmp_path: Path) -> None:
+    """A run with no rows (the server stopped before the first one): every endpoint answers,
+    with nothing to measure; a window past the end is empty, not an error."""
+    rec = make_recorder(tmp_path)
+    record_run(rec, RunSpec(kp=2.0, kd=0.7))
+    meta = {"controller": {"name": "joint_pd", "gains": {"kp": 1.0, "kd": 0.5}}}
+    if hasattr(rec, "open"):
+        rec.open(meta)
+        rec.started(0)
+    else:
+        rec.start({**meta, "start_seq": 0})
+    with client_for(tmp_path) as client:  # a new recorder: the open run is now interrupted
+        table = client.get("/api/runs/compare", params={"ids": "1,2"})
+        assert table.status_code == 200, table.text
+        assert table.json()["runs"][1]["metrics"]["n_samples"] == 0
+        assert table.json()["runs"][1]["metrics"]["peak_torque_nm"] is None
+        for path in ("data.mcap", "data.mat", "plot.png", "envelope"):
+            r = client.get(f"/api/runs/2/{path}")
+            assert r.status_code == 200, (path, r.text)
+        assert read_mcap(client.get("/api/runs/2/data.mcap").content)["samples"] == []
+        past = client.get("/api/runs/1/envelope", params={"t0": 1e5})
+        assert past.status_code == 200 and past.json()["n_rows"] == 0
