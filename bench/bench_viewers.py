@@ -234,7 +234,7 @@ def report(rows: list[dict], relay: bool, apart: bool, seconds: float) -> str:
         lines += [
             "",
             f"Extrapolated linearly to 100 viewers from the worst row: "
-            f"{max(per) * 100 / 1e3:.2f} core of the server's process.",
+            f"{max(0.0, max(per)) * 100 / 1e3:.2f} core of the server's process.",
         ]
     return "\n".join(lines)
 
