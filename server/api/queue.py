@@ -239,10 +239,8 @@ def read_sessions(
     until: Annotated[float | None, Query(ge=0, le=1e11, description="[s] epoch.")] = None,
 ) -> list[dict[str, Any]]:
     """Lecturer: every slot (who, from, to, how it ended, its runs), oldest first."""
-    q = queue_of(lab)
-    q.require_lecturer(token)
     lo, hi = _range(day, since, until)
-    return [r.to_json() for r in q.store.sessions(lo, hi)]
+    return [r.to_json() for r in queue_of(lab).sessions(token, lo, hi)]
 
 
 @router.get("/sessions.csv", response_class=PlainTextResponse)
@@ -252,10 +250,8 @@ def export_sessions(
     day: Annotated[dt.date | None, Query(description="Server-local day (default today).")] = None,
 ) -> PlainTextResponse:
     """Lecturer: the day's sessions log as CSV."""
-    q = queue_of(lab)
-    q.require_lecturer(token)
     day = day or dt.date.today()
-    text = sessions_csv(q.store.sessions(*day_bounds(day)))
+    text = sessions_csv(queue_of(lab).sessions(token, *day_bounds(day)))
     return PlainTextResponse(
         text,
         media_type="text/csv",

@@ -39,7 +39,14 @@ from typing import Any, Literal
 
 from ..errors import LabError
 from ..lease import LeaseError
-from .store import BlockRecord, MemoryStore, QueueSnapshot, QueueStore, WaitingRecord
+from .store import (
+    BlockRecord,
+    MemoryStore,
+    QueueSnapshot,
+    QueueStore,
+    SessionRecord,
+    WaitingRecord,
+)
 
 __all__ = [
     "ClassQueue",
@@ -218,10 +225,14 @@ class ClassQueue:
         return bool(token) and same_digest(token_digest(token), self._lecturer)
 
     def require_lecturer(self, token: str | None) -> None:
+        if self._lecturer is None:
+            why = "this call needs the lecturer token, and none is set (FLEXLAB_LECTURER_TOKEN)"
+        else:
+            why = "this call needs the lecturer token"
         if not token:
-            raise LeaseError("unauthorized", "this call needs the lecturer token")
+            raise LeaseError("unauthorized", why)
         if not self.is_lecturer(token):
-            raise LeaseError("forbidden", "this call needs the lecturer token")
+            raise LeaseError("forbidden", why)
 
     def _find(self, token: str | None) -> tuple[Slot | None, int | None]:
         """(the slot if ``token`` holds it, the 0-based waiting index if it waits)."""
@@ -766,6 +777,14 @@ class ClassQueue:
             self._advance(now)
             self._changed()
         self._notify()
+
+    def sessions(
+        self, token: str | None, since: float | None = None, until: float | None = None
+    ) -> list[SessionRecord]:
+        """The lecturer's sessions log: slots offered in [since, until), oldest first."""
+        self.require_lecturer(token)
+        with self._lock:  # a consistent read while slots open and close
+            return self.store.sessions(since, until)
 
     # --- runs ----------------------------------------------------------------------------
     def note_run(self, run_id: int, operator: str | None) -> None:
