@@ -33,12 +33,12 @@ from typing import Any
 from . import realtime
 from .backend import Backend
 from .controllers.base import Controller
-from .loop import (
+from .loop import ControlLoop
+from .loop_commands import (
     ControllerDesigns,
-    ControlLoop,
     LoopCommandError,
-    _validation_error,
     build_reference,
+    command_error,
     follows_the_controller,
 )
 from .loop_handle import LoopStatus
@@ -346,7 +346,7 @@ class LoopProcess:
         try:
             commit = shadow.prepare_gains(**gains)
         except Exception as exc:
-            raise _validation_error(exc, "gains") from exc
+            raise command_error(exc, "gains") from exc
         before = dict(vars(shadow))
         commit()
         updates = {k: v for k, v in vars(shadow).items() if before.get(k, _MISSING) is not v}

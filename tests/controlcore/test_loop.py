@@ -591,7 +591,7 @@ def test_max_stall_setting_overrides_only_the_stall_limit() -> None:
 
 
 def test_a_repeated_switch_copies_the_design_and_starts_fresh() -> None:
-    from controlcore.loop import ControllerDesigns
+    from controlcore.loop_commands import ControllerDesigns
     from controlcore.model import FlexLinkModel
     from controlcore.signals import Measurement, RefSample
 
