@@ -81,8 +81,11 @@ FloatArray = npt.NDArray[np.float64]
 Clock = Literal["realtime", "virtual"]
 _MAX_DELAY_S = 0.1
 #: Transport delay of the default simulated rig (``SimRigConfig()``: the lab's sim backend,
-#: experiments, presets) [s]. ``SimRig(...)``'s keywords and ``ActuatorOptions()`` stay ideal.
-DEFAULT_TRANSPORT_DELAY_S = 0.0
+#: experiments, presets) [s]: 1 ms, issue 12's figure for our serial DAQ path until
+#: bench_serial measures it (bench/RESULTS.md: 0.39 ms p50 / 1.2 ms p99 per cycle). The
+#: default gains hold there (issue 12 targets met at 0/1/2 ms); the paper-faithful presets
+#: do not. ``SimRig(...)``'s keywords and ``ActuatorOptions()`` stay ideal (delay 0).
+DEFAULT_TRANSPORT_DELAY_S = 1e-3
 
 
 def _check_nonneg(obj: object, names: tuple[str, ...]) -> None:
