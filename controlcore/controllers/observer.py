@@ -59,8 +59,10 @@ FloatArray = npt.NDArray[np.float64]
 
 #: A reading interval within this fraction of dt counts as nominal.
 _NOMINAL = 0.01
-#: Longest stall [periods] propagated step by step; a longer gap restarts the filter.
-_MAX_STALL = 5000
+#: Longest stall [periods] propagated step by step (about 3 µs each); a longer gap restarts
+#: the filter from the reading (a device's watchdog zeroes its output after 50 ms anyway, and
+#: the supervisor faults a stall long before this).
+_MAX_STALL = 1000
 
 
 @dataclass(frozen=True)
