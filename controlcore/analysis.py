@@ -440,7 +440,8 @@ def run_metrics(result: _Run, *, settle_periods: float = 1.0) -> dict[str, Any]:
     t = t_all[keep]
     dt = float(np.median(np.diff(t)))
     out["n_samples"] = int(t.size)
-    out["duration_s"] = float(t[-1] - t[0] + dt)
+    # rounded to 1 ns: loop time is a running sum of periods (20 s reads 20.0000000000015)
+    out["duration_s"] = round(float(t[-1] - t[0] + dt), 9)
     out["peak_torque_nm"] = float(np.max(np.abs(col["torque"])))
     out["peak_tip_deflection_m"] = float(np.max(np.abs(col["tip_deflection"])))
     if "true_tip_deflection" in col:
