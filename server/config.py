@@ -76,7 +76,7 @@ class Settings(BaseSettings):
         None, description="Token that may revoke any operator lease (required off loopback)."
     )
     lease_ttl_s: float = Field(
-        30.0, gt=0.5, le=3600.0, description="[s] a lease expires this long after a heartbeat."
+        10.0, gt=0.5, le=3600.0, description="[s] a lease expires this long after a heartbeat."
     )
     rate_hz: float = Field(1000.0, gt=0.0, le=10_000.0, description="[Hz] control loop rate.")
     loop_runner: Literal["process", "thread"] = Field(

@@ -20,6 +20,7 @@ import importlib.metadata
 import logging
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -111,6 +112,8 @@ class Lab:
             max_duration_s=settings.simulate_max_duration_s,
             rate_hz=self.rate_hz,
         )
+        #: Called with (run_id, operator) after every run start (the class queue's hook).
+        self.run_listeners: list[Callable[[int, str | None], None]] = []
         self._closed = False
 
     def _limits(self) -> SafetyLimits | None:
@@ -320,6 +323,8 @@ class Lab:
                 self.recorder.discard()
                 raise
             self.recorder.started(info["start_seq"], loop_run_id=info["id"])
+        for listener in self.run_listeners:
+            listener(run_id, operator)
         return {"mode": "RUNNING", "run_id": run_id, "loop_run": json_safe(info)}
 
     def stop(self) -> dict[str, Any]:

@@ -23,6 +23,7 @@ from fastapi.staticfiles import StaticFiles
 
 from . import viz
 from .api import routers
+from .classroom.classroom import Classroom
 from .config import Settings
 from .errors import BodyLimitMiddleware, install_error_handlers
 from .hosts import HostCheckMiddleware, allowed_names, public_urls
@@ -45,9 +46,15 @@ times [s], strains dimensionless.
 the rig never depends on a lease, a token or the page it comes from. Every other change needs
 the operator lease: `POST /api/lease` with `{"name": ...}` returns a token; send
 `Authorization: Bearer <token>` and renew it with `POST /api/lease/heartbeat` before `ttl_s`.
+A class shares the rig through the queue: `POST /api/queue {"name"}` returns your token; when
+your turn comes confirm with `POST /api/queue/confirm`; `POST /api/lease` on a held rig answers
+409 pointing at `/api/queue`.
 
-**Errors**: `{"code", "message", "field"}` — 401/403 lease, 404 unknown run or name,
-409 wrong mode or lease held, 413 body too large, 422 invalid value (naming the field).
+**Errors**: `{"code", "message", "field"}` — 400 `bad_host` (a Host header this server does not
+go by), 401/403 lease, 404 unknown run or name, 409 wrong mode or lease held, 413 body too
+large, 422 invalid value (naming the field; `over_budget` for the data budget), 503
+`loop_down` (the control loop died: Reset restarts it) or `busy`, 507 `insufficient_storage`
+(the run cannot be recorded; the rig stays idle).
 
 **Live stream**: `WS /api/stream?decimate=N` sends JSON frames
 `{"seq", "first_sample", "decimate", "fields", "samples": [[...], ...]}` at 50 frames/s by
@@ -66,15 +73,24 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # CPU pins the calling thread to the others, and every thread started later inherits
         # that (uvicorn's worker threads, the pump, viser, the simulation worker).
         lab = Lab(settings)
+        room: Classroom | None = None
         try:
             lab.start()
             lab.stream.bind(asyncio.get_running_loop())
             app.state.lab = lab
+            room = Classroom(lab)  # the class queue: its database, slot timer, run hook
+            room.start()
+            app.state.classroom = room
+            # Built here, not by the first GET /openapi.json inside a request (it held the
+            # event loop for seconds on a loaded machine: heartbeats missed their TTL).
+            await asyncio.to_thread(app.openapi)
             if settings.viser:
                 viz.attach_scene(app, lab.scene, max_relay_clients=settings.viser_max_clients)
             log.info("lab ready: backend %s at %g Hz", settings.backend, settings.rate_hz)
             yield
         finally:
+            if room is not None:
+                await asyncio.to_thread(room.close)
             await lab.stream.close_all()
             await asyncio.to_thread(lab.close)
 

@@ -10,6 +10,7 @@ from . import (
     health,
     lease,
     model,
+    queue,
     reference,
     run,
     runs,
@@ -33,5 +34,6 @@ routers: tuple[APIRouter, ...] = (
     runs.router,
     simulate.router,
     lease.router,
+    queue.router,
     stream.router,
 )

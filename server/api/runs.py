@@ -6,7 +6,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Query
 from fastapi import Path as PathParam
 from fastapi.responses import StreamingResponse
 
@@ -34,9 +34,17 @@ def _meta(lab: Any, run_id: int) -> dict[str, Any]:
 
 
 @router.get("/runs", response_model=list[RunMeta])
-def list_runs(lab: LabDep) -> list[dict[str, Any]]:
+def list_runs(
+    lab: LabDep,
+    operator: Annotated[
+        str | None, Query(max_length=64, description="only the runs of this operator")
+    ] = None,
+) -> list[dict[str, Any]]:
     """Every recorded run, oldest first (summary: see the run itself for everything)."""
-    return [{k: m.get(k) for k in _SUMMARY_KEYS} for m in lab.recorder.list_runs()]
+    runs = lab.recorder.list_runs()
+    if operator is not None:
+        runs = [m for m in runs if m.get("operator") == operator]
+    return [{k: m.get(k) for k in _SUMMARY_KEYS} for m in runs]
 
 
 @router.get("/runs/{run_id}", response_model=RunMeta)

@@ -49,6 +49,8 @@ def test_no_server_errors(
         operation = result.ok()
         if operation.method.upper() == "DELETE" and operation.path == "/api/lease":
             continue  # would drop the token the other cases use (see test_lease_restart)
+        if operation.method.upper() == "GET" and operation.path == "/api/queue":
+            continue  # a long poll: a generated wait_s holds the case for up to 30 s
         seen.append(operation.label)
 
         @given(case=operation.as_strategy())
