@@ -23,7 +23,7 @@ from controlcore.loop import ControlLoop
 from controlcore.safety import Mode
 from hw.emulator import DeviceEmulator
 from hw.serial_rig import SerialRig
-from hw.sim import SimRig
+from hw.sim import ActuatorOptions, SimRig
 
 STRAIN_FB = {"kp": 3.0, "kv": 1.2, "g": 1.0}
 STEP = {"kind": "step", "amplitude": 1.57}
@@ -57,7 +57,8 @@ def test_sim_loop_at_1_khz_holds_the_step(
     fed by the delay observer (default) and by the paper's filtered rate. Measured: settling
     1.047 s / 1.065 s, overshoot 0.05 %, peak estimated tip deflection 110.7 / 108.4 mm;
     ±5 % catches a regression."""
-    loop = ControlLoop(SimRig(clock="virtual"), rate_hz=1000.0, virtual_time=True)
+    rig = SimRig(clock="virtual", actuator=ActuatorOptions(delay_s=0.0))  # the paper's loop
+    loop = ControlLoop(rig, rate_hz=1000.0, virtual_time=True)
     try:
         loop.set_controller("strain_feedback", {**STRAIN_FB, "estimate": estimate})
         loop.set_reference(STEP)
