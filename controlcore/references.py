@@ -36,7 +36,7 @@ from __future__ import annotations
 import abc
 import math
 from collections.abc import Sequence
-from typing import Annotated, Any, Literal, get_args
+from typing import Annotated, Any, ClassVar, Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
@@ -584,15 +584,22 @@ class StepSpec(_SpecBase):
         return Step(self.amplitude, **common)
 
 
-class RampSpec(_SpecBase):
-    """A constant-velocity ramp of ``amplitude`` [rad] over ``duration`` [s]."""
+class _MoveSpec(_SpecBase):
+    """A rest-to-rest move of ``amplitude`` [rad] over ``duration`` [s] by ``_move``."""
 
-    kind: Literal["ramp"] = "ramp"
+    _move: ClassVar[type[Ramp] | type[MinimumJerk]]
     amplitude: _Amplitude
     duration: _Duration = 1.0
 
     def _make(self, common: dict[str, float], loop_rate_hz: float) -> Reference:
-        return Ramp(self.amplitude, self.duration, **common)
+        return self._move(self.amplitude, self.duration, **common)
+
+
+class RampSpec(_MoveSpec):
+    """A constant-velocity ramp of ``amplitude`` [rad] over ``duration`` [s]."""
+
+    _move = Ramp
+    kind: Literal["ramp"] = "ramp"
 
 
 class TrapezoidSpec(_SpecBase):
@@ -665,15 +672,11 @@ class ChirpSpec(_SpecBase):
         )
 
 
-class MinimumJerkSpec(_SpecBase):
+class MinimumJerkSpec(_MoveSpec):
     """Minimum-jerk rest-to-rest move of ``amplitude`` over ``duration``."""
 
+    _move = MinimumJerk
     kind: Literal["minimum_jerk"] = "minimum_jerk"
-    amplitude: _Amplitude
-    duration: _Duration = 1.0
-
-    def _make(self, common: dict[str, float], loop_rate_hz: float) -> Reference:
-        return MinimumJerk(self.amplitude, self.duration, **common)
 
 
 class SampledSpec(_SpecBase):
