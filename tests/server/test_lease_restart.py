@@ -197,4 +197,5 @@ def test_restart_keeps_runs(server: LiveServer, data_dir: Path) -> None:
     finally:
         assert restarted.stop() == 0  # SIGINT: graceful, the run is stopped and closed
     on_disk = json.loads((data_dir / f"run-{new_id:06d}" / "meta.json").read_text())
-    assert on_disk["status"] == "complete" and on_disk["n_samples"] > 0
+    # Closed, not left "recording": a run with no duration ended by the shutdown is "stopped".
+    assert on_disk["status"] == "stopped" and on_disk["n_samples"] > 0
