@@ -15,7 +15,7 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..classroom.queue import ClassQueue
+from ..classroom.queue import ClassQueue, QueueError
 from ..classroom.sessions import day_bounds, sessions_csv
 from ..deps import LabDep, TokenDep
 from ..schemas import ERROR_RESPONSES, ErrorBody
@@ -222,11 +222,17 @@ def set_maintenance(lab: LabDep, body: MaintenanceRequest, token: TokenDep) -> d
     return {"maintenance": body.on, "message": body.message or None}
 
 
+def _day(day: dt.date) -> tuple[float, float]:
+    if not 1970 <= day.year <= 9998:  # epoch seconds, and a next day that exists
+        raise QueueError(422, "invalid", "day: a date from 1970 to 9998", "day")
+    return day_bounds(day)
+
+
 def _range(
     day: dt.date | None, since: float | None, until: float | None
 ) -> tuple[float | None, float | None]:
     if day is not None:
-        return day_bounds(day)
+        return _day(day)
     return since, until
 
 
@@ -239,8 +245,10 @@ def read_sessions(
     until: Annotated[float | None, Query(ge=0, le=1e11, description="[s] epoch.")] = None,
 ) -> list[dict[str, Any]]:
     """Lecturer: every slot (who, from, to, how it ended, its runs), oldest first."""
+    q = queue_of(lab)
+    q.require_lecturer(token)
     lo, hi = _range(day, since, until)
-    return [r.to_json() for r in queue_of(lab).sessions(token, lo, hi)]
+    return [r.to_json() for r in q.sessions(token, lo, hi)]
 
 
 @router.get("/sessions.csv", response_class=PlainTextResponse)
@@ -250,8 +258,10 @@ def export_sessions(
     day: Annotated[dt.date | None, Query(description="Server-local day (default today).")] = None,
 ) -> PlainTextResponse:
     """Lecturer: the day's sessions log as CSV."""
+    q = queue_of(lab)
+    q.require_lecturer(token)
     day = day or dt.date.today()
-    text = sessions_csv(queue_of(lab).sessions(token, *day_bounds(day)))
+    text = sessions_csv(q.sessions(token, *_day(day)))
     return PlainTextResponse(
         text,
         media_type="text/csv",

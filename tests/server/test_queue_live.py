@@ -407,6 +407,9 @@ def test_lease_calls_keep_working(url: str) -> None:
     assert lines[0].startswith("id,name,role,offered_at,from,to")
     assert any(",Oz,student," in line and ",revoked," in line for line in lines[1:])
     assert HTTP.get(url + "/api/sessions.csv").status_code == 401
+    for day in ("0001-01-01", "9999-12-31"):  # no epoch second, or no next day: 422, not 500
+        r = HTTP.get(url + "/api/sessions", params={"day": day}, headers=LECT)
+        assert r.status_code == 422 and r.json()["field"] == "day", r.text
     assert HTTP.get(url + "/api/sessions", headers=bearer(ned)).status_code == 403
 
 
