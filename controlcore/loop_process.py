@@ -141,11 +141,12 @@ def _child_main(
 def _serve(loop: ControlLoop, method: str, args: tuple, kwargs: dict[str, Any]) -> Any:
     """One command in the child's command thread."""
     if method == "commit_gains":
-        name, gains, updates = args
+        name, gains, commit = args
         ctrl = loop.controller
         if ctrl.name != name or ctrl.gains.model_dump() != gains:
             raise LoopCommandError("conflict", "the controller changed meanwhile")
-        return loop.commit_gains(ctrl, lambda: ctrl.__dict__.update(updates))
+        # apply_to: a redesigned observer adopts the running state of the child's own.
+        return loop.commit_gains(ctrl, lambda: commit.apply_to(ctrl))
     if method == "replace_backend":
         result = loop.replace_backend(args[0])
         return {**result, **_ready_info(loop)}
@@ -341,17 +342,14 @@ class LoopProcess:
     def set_gains(self, gains: dict[str, Any]) -> dict[str, Any]:
         if not isinstance(gains, dict):
             raise LoopCommandError("invalid", "gains must be an object", "gains")
-        live = self._mirror
-        shadow = self._design(live.name, live.gains.model_dump())
+        mirror = self._mirror  # never runs: its design equals the child's controller's
         try:
-            commit = shadow.prepare_gains(**gains)
+            commit = mirror.prepare_gains(**gains)  # validation and redesign, here
         except Exception as exc:
             raise command_error(exc, "gains") from exc
-        before = dict(vars(shadow))
-        commit()
-        updates = {k: v for k, v in vars(shadow).items() if before.get(k, _MISSING) is not v}
-        result = self._call("commit_gains", live.name, live.gains.model_dump(), updates)
-        self._mirror = shadow
+        was = (mirror.name, mirror.gains.model_dump())
+        result = self._call("commit_gains", *was, commit)  # pickled: the updates only
+        commit()  # the mirror follows the child
         self._live["controller"] = result
         return result
 
@@ -474,6 +472,3 @@ class LoopProcess:
 
     def __exit__(self, *exc: object) -> None:
         self.shutdown()
-
-
-_MISSING = object()

@@ -473,6 +473,9 @@ def test_sigstop_of_the_loop_process_faults_naming_the_stall() -> None:
         st = proc.status()
         assert st.mode == "FAULT" and st.alive
         assert 1000 <= _stalled_ms(st.reason) < 5000
+        mark = proc.ring.seq
+        while proc.ring.seq < mark + 20:  # some cycles after the fault
+            assert time.monotonic() < deadline
         rows, _ = proc.ring.read_since(seq)
         late = np.nonzero((rows[:, ix["period_error"]] > 0.9) | (rows[:, ix["exec_time"]] > 0.9))
         k = int(late[0][0])
@@ -609,3 +612,32 @@ def test_a_repeated_switch_copies_the_design_and_starts_fresh() -> None:
     with pytest.raises(LoopCommandError) as e:
         designs.build("lqr", {"q_theta": -9.0})
     assert e.value.field == "gains.q_theta"
+
+
+def test_a_live_gain_change_through_the_process_keeps_the_observer_running() -> None:
+    """The child adopts the parent's redesign without restarting its estimate: no torque
+    bump (a re-primed observer restarts θ̇ at 0: a kv·θ̇ ≈ 1.2 N·m jump on this sine).
+
+    The child's own code path (``_serve``) and the wire format (the model by reference), on a
+    virtual-time loop so that the torque is deterministic."""
+    from controlcore.loop_process import _dumps, _serve, _Unpickler
+
+    loop = _virtual_loop()
+    loop.set_controller("strain_feedback", {})
+    loop.set_reference({"kind": "sine", "amplitude": 0.3, "frequency_hz": 0.5})
+    loop.run()
+    loop.run_for(1.0)  # at 1 s the sine's rate is at its peak, 0.3·π rad/s
+    mirror = loop._designs.build("strain_feedback", {})  # the parent's idle copy
+    commit = mirror.prepare_gains(observer_torque_noise=0.006)  # a new observer design
+    assert "_observer" in commit.updates
+    wire = _dumps(
+        (1, "commit_gains", ("strain_feedback", mirror.gains.model_dump(), commit), {}), loop.model
+    )
+    _, method, args, kwargs = _Unpickler(wire, loop.model).load()
+    k = loop.ring.seq
+    assert _serve(loop, method, args, kwargs)["gains"]["observer_torque_noise"] == 0.006
+    loop.run_for(0.2)
+    tau = _columns(loop)["torque"]
+    typical = np.abs(np.diff(tau[k - 300 : k])).max()
+    around = np.abs(np.diff(tau[k - 1 : k + 100])).max()
+    assert around <= 2.0 * typical, (around, typical)
