@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -29,7 +30,9 @@ pytestmark = [pytest.mark.browser, pytest.mark.timeout(240)]
 # as soon as their condition holds, so a fast machine does not pay for these.
 expect.set_options(timeout=20_000)
 
-VIEWPORT = {"width": 1920, "height": 1080}
+# The projector size of a lecture room (issue 14): the session runs at it, and the README's
+# screenshot is taken at it.
+VIEWPORT = {"width": 1280, "height": 720}
 REFERENCE_KINDS = {
     "step", "ramp", "trapezoid", "sine", "square", "chirp", "minimum_jerk", "sampled",
 }  # fmt: skip
@@ -38,8 +41,15 @@ REFERENCE_KINDS = {
 class Console:
     """One console tab: its page and every console error or page error it reported."""
 
-    def __init__(self, browser: Browser, url: str, *, view_3d: bool = True) -> None:
-        self.context = browser.new_context(viewport=VIEWPORT, accept_downloads=True)
+    def __init__(
+        self,
+        browser: Browser,
+        url: str,
+        *,
+        view_3d: bool = True,
+        viewport: dict[str, int] | None = None,
+    ) -> None:
+        self.context = browser.new_context(viewport=viewport or VIEWPORT, accept_downloads=True)
         if not view_3d:
             # The console remembers the viewer's choice of no 3D view.
             self.context.add_init_script("localStorage.setItem('flexlab.view3d', 'off')")
@@ -192,22 +202,31 @@ def test_a_viewer_zooms_a_chart_by_dragging_and_returns_to_live(viewer: Console)
     left, right = box["x"] + 64, box["x"] + box["width"] - 12  # the plot's margins
     y = box["y"] + box["height"] / 2
     x1, x2 = left + 0.4 * (right - left), left + 0.6 * (right - left)
-    span = viewer.js("flexlab.state.view.span")
+    span = viewer.js("flexlab.panels.live.view.span")
     # Hovering shows the values at that time; dragging selects [t1, t2] and pauses there.
     page.mouse.move(x1, y)
     page.mouse.down()
     page.mouse.move(x2, y, steps=5)
     page.mouse.up()
-    view = viewer.js("({...flexlab.state.view, frozen: null})")
+    view = viewer.js("({...flexlab.panels.live.view, frozen: null})")
     assert view["paused"] is True
     assert view["t1"] - view["t0"] == pytest.approx(0.2 * span, abs=0.05 * span)
     expect(page.locator("#pause")).to_contain_text("Live")
     expect(page.locator("#span-label")).to_contain_text(f"{view['t1'] - view['t0']:.1f} s")
     # A double click goes back to the live 10 s window.
     page.mouse.dblclick(x1, y)
-    viewer.wait("!flexlab.state.view.paused")
+    viewer.wait("!flexlab.panels.live.view.paused")
     expect(page.locator("#span-label")).to_contain_text(f"{span:.1f} s window")
     assert viewer.errors == []
+
+
+def claim(console: Console, name: str = "Operator") -> None:
+    """Claim the lease in this tab (if it does not hold it yet)."""
+    if console.js("document.body.dataset.lease") == "mine":
+        return
+    console.page.fill("#lease-name", name)
+    console.page.click("#lease-claim")
+    console.wait("document.body.dataset.lease === 'mine'")
 
 
 def test_operator_runs_a_strain_feedback_step_a_viewer_sees_it(
@@ -215,9 +234,7 @@ def test_operator_runs_a_strain_feedback_step_a_viewer_sees_it(
 ) -> None:
     page = operator.page
     phase("operator claims the lease")
-    page.fill("#lease-name", "Operator")
-    page.click("#lease-claim")
-    operator.wait("document.body.dataset.lease === 'mine'")
+    claim(operator)
     expect(viewer.page.locator("#lease-status")).to_contain_text("Operator", timeout=10_000)
 
     phase("strain feedback, kv")
@@ -260,10 +277,10 @@ def test_operator_runs_a_strain_feedback_step_a_viewer_sees_it(
     # Live tuning while running. If this machine starves the loop into a FAULT before the
     # change is applied, the change did not happen during a run: run again and retry.
     for kp_live in (3.2, 3.3, 3.4):
-        kp.fill(str(kp_live))  # committed with Enter once running
         phase("run")
         run_id = start_run(operator, api)
         phase("running: live kp")
+        kp.fill(str(kp_live))
         kp.press("Enter")
         expect(page.locator("#gain-status")).to_contain_text(f"kp = {kp_live} applied")
         assert api.get("/api/controller").json()["gains"]["kp"] == kp_live
@@ -294,7 +311,7 @@ def test_operator_runs_a_strain_feedback_step_a_viewer_sees_it(
     # Pause freezes the charts with the step in them (while live they move on).
     page.click("#pause")
     expect(page.locator("#pause")).to_have_attribute("aria-pressed", "true")
-    frozen = operator.js("flexlab.state.view.t1")
+    frozen = operator.js("flexlab.panels.live.view.t1")
 
     phase("3D view back on")
     # Back on, the 3D view shows the beam where the step left it: other pixels than before.
@@ -311,12 +328,12 @@ def test_operator_runs_a_strain_feedback_step_a_viewer_sees_it(
     now = api.get("/api/state").json()["sample"]["hub_angle"]
     assert abs(drawn) > 0.15 and abs(drawn - now) < 0.01
     # Still paused: the charts did not move on while the 3D view loaded.
-    assert operator.js("flexlab.state.view.t1") == frozen
+    assert operator.js("flexlab.panels.live.view.t1") == frozen
     assert operator.js("flexlab.ring.last('t')") > frozen
     # viser's notice about software WebGL is right for a laptop but noise in the README.
     notice = page.frame_locator("#viser").locator("[class*='Notification-closeButton']")
     if notice.count():
-        notice.first.click()
+        notice.first.dispatch_event("click")  # wherever the narrow view put it
     shot = screenshots / "02-operator-after-step.png"
     page.screenshot(path=str(shot))
     save_readme_shot(shot)
@@ -334,14 +351,25 @@ def test_operator_runs_a_strain_feedback_step_a_viewer_sees_it(
     # Its plot against the reference, and its CSV.
     row.get_by_role("button", name="Plot").click()
     expect(page.locator("#run-plot-section")).to_be_visible(timeout=20_000)
-    expect(page.locator("#run-plot-caption")).to_contain_text("kv=1.3", timeout=20_000)
+    caption = page.locator("#run-plot-caption")
+    expect(caption).to_contain_text("kv=1.3", timeout=20_000)
+    # The caption lists the change made during the run, with its time in the run.
+    expect(caption).to_contain_text(re.compile(rf"changes: kp={kp_live} at \d+\.\d\d s"))
     with page.expect_download() as download:
         row.get_by_role("link", name="CSV").click()
     csv_text = Path(download.value.path()).read_text()
     header, *lines = csv_text.strip().splitlines()
-    assert header.split(",")[:2] == ["t", "hub_angle"]
+    assert header.split(",")[:2] == ["t [s]", "hub_angle [rad]"]
     meta = api.get(f"/api/runs/{run_id}").json()
-    assert len(lines) == meta["n_samples"] > 100
+    assert len(lines) == meta["n_samples"] == meta["rows_recorded"] > 100
+    # The run's counters as its record has them (issue 13 item 9).
+    counters = {
+        "cycles": f"{meta['cycles_executed']} / {meta['cycles_skipped']}",
+        "rows": f"{meta['rows_recorded']} / {meta['samples_lost']}",
+    }
+    for name, text in counters.items():
+        expect(row.locator(f"td[data-counter='{name}']")).to_have_text(text)
+    expect(row.locator("td.run-end")).to_have_text("stopped")
     # The gain change went to the loop during the run: the run's record has it.
     changes = [e.get("changed") for e in meta["events"] if e["kind"] == "gains"]
     assert {"kp": kp_live} in changes, meta["events"]
@@ -351,7 +379,172 @@ def test_operator_runs_a_strain_feedback_step_a_viewer_sees_it(
     assert operator.errors == [] and viewer.errors == []
 
 
-def start_run(operator: Console, api: httpx.Client, attempts: int = 3) -> int:
+def test_a_gain_edit_is_sent_once_and_bad_input_stays_in_the_page(
+    operator: Console, api: httpx.Client
+) -> None:
+    """Enter, then leaving the field, is one edit: one PATCH, never a second one aimed at the
+    controller picked next (issue 14 item 4). What is no number is refused in the page."""
+    page = operator.page
+    claim(operator)
+    sent: list[tuple[str, str]] = []
+    refused: list[int] = []
+
+    def on_request(req: Any) -> None:
+        if "/api/controller" in req.url and req.method in ("PATCH", "PUT"):
+            sent.append((req.method, req.post_data or ""))
+
+    page.on("request", on_request)
+    page.on("response", lambda r: refused.append(r.status) if r.status >= 400 else None)
+    page.select_option("#controller-select", "strain_feedback")
+    expect(page.locator("#gain-status")).to_contain_text("strain feedback selected")
+    sent.clear()
+    kv = page.locator("#gain-form input[name='kv']")
+    kv.fill("1.4")
+    with page.expect_response(lambda r: r.url.endswith("/api/controller/gains")):
+        kv.press("Enter")
+    expect(page.locator("#gain-status")).to_contain_text("kv = 1.4 applied")
+    # Leave the field for the controller picker (the blur that used to send it again) and
+    # switch: the PUT is the only request that follows.
+    page.focus("#controller-select")
+    with page.expect_response(lambda r: r.request.method == "PUT"):
+        page.select_option("#controller-select", "joint_pd")
+    expect(page.locator("#gain-status")).to_contain_text("joint pd selected")
+    assert [m for m, _ in sent] == ["PATCH", "PUT"], sent
+    assert json.loads(sent[0][1]) == {"gains": {"kv": 1.4}}
+    # Letters, an empty field, a half-typed exponent: a plain message at the field, no request.
+    kp = page.locator("#gain-form input[name='kp']")
+    field_error = page.locator("#gain-form [data-field='kp'] .field-error")
+    empty = r"enter a number \(default 1\.5\)"  # Chromium keeps no letters: "abc" is ""
+    bad = (("abc", empty), ("", empty), ("1e", "not a number"))
+    for typed, message in bad:
+        kp.fill("")
+        kp.press_sequentially(typed)
+        kp.press("Enter")
+        expect(field_error).to_have_text(re.compile(message))
+        kp.blur()
+    kp.fill("1.5")  # the value it had: nothing to send
+    kp.press("Enter")
+    expect(field_error).to_have_text("")
+    assert [m for m, _ in sent] == ["PATCH", "PUT"], sent
+    assert refused == [], refused
+    assert "Dictionary" not in page.locator("#controller-card").inner_text()
+    page.select_option("#controller-select", "strain_feedback")
+    expect(page.locator("#gain-status")).to_contain_text("strain feedback selected")
+    page.remove_listener("request", on_request)
+
+
+LAYOUT_SIZES = [(1280, 720), (1440, 900), (1920, 1080)]
+
+# Every canvas plot's text boxes (chart.js notes each one it draws, in CSS px), whether its
+# title was shortened, and its size.
+PLOT_BOXES = """() => {
+  const p = flexlab.panels;
+  const plots = [...p.live.charts, p.runs.plot, p.model.plot];
+  return plots.map((c) => ({
+    id: c.canvas.id, title: c.title, width: c.width, height: c.height,
+    boxes: c.boxes.map((b) => ({ ...b })),
+  }));
+}"""
+
+# Boxes in the page (CSS px) of what must be seen whole: the element's box and whether its
+# content is cut (scrollWidth beyond clientWidth).
+ELEMENT_BOXES = """(sels) => sels.flatMap((sel) => [...document.querySelectorAll(sel)].map((e) => {
+  const r = e.getBoundingClientRect();
+  return { sel, text: e.textContent.trim(), x: r.x, y: r.y, w: r.width, h: r.height,
+           cut: e.scrollWidth > e.clientWidth + 1 || e.scrollHeight > e.clientHeight + 1 };
+}))"""
+
+
+def _overlap(a: dict[str, float], b: dict[str, float]) -> bool:
+    return (
+        a["x"] < b["x"] + b["w"]
+        and b["x"] < a["x"] + a["w"]
+        and a["y"] < b["y"] + b["h"]
+        and b["y"] < a["y"] + a["h"]
+    )
+
+
+def _inside(inner: dict[str, float], outer: dict[str, float], slack: float = 0.5) -> bool:
+    return (
+        inner["x"] >= outer["x"] - slack
+        and inner["y"] >= outer["y"] - slack
+        and inner["x"] + inner["w"] <= outer["x"] + outer["w"] + slack
+        and inner["y"] + inner["h"] <= outer["y"] + outer["h"] + slack
+    )
+
+
+def test_layout_at_lecture_room_sizes(browser: Browser, server: Server, screenshots: Path) -> None:
+    """Issue 14 item 5 at 1280×720, 1440×900 and 1920×1080, measured on bounding boxes: no
+    chart text clipped or overlapping, every Runs-table button whole, Run and E-STOP in the
+    first viewport, the metrics on at most three lines."""
+    c = Console(browser, server.url, view_3d=False)
+    page = c.page
+    try:
+        # The 3D panel's box as it is with the view on (the column the charts share), without
+        # starting its software-WebGL client beside the loop.
+        page.evaluate(
+            "document.querySelector('#live').classList.remove('no-3d');"
+            "document.querySelector('#viser').hidden = false"
+        )
+        c.wait("document.querySelectorAll('#runs-body tr').length > 0")
+        page.locator("#runs-body tr").first.get_by_role("button", name="Plot").click()
+        expect(page.locator("#run-plot-section")).to_be_visible()
+        problems: list[str] = []
+        for w, h in LAYOUT_SIZES:
+            page.set_viewport_size({"width": w, "height": h})
+            # Every plot drawn at the new size now (not at the draw loop's next frame).
+            page.evaluate(
+                "window.scrollTo(0, 0); flexlab.panels.live.drawNow();"
+                "flexlab.panels.runs.plot.draw(); flexlab.panels.model.plot.draw()"
+            )
+            page.screenshot(path=str(screenshots / f"layout-{w}x{h}.png"))
+            for plot in page.evaluate(PLOT_BOXES):
+                where = f"{w}×{h} {plot['id']}"
+                canvas = {"x": 0, "y": 0, "w": plot["width"], "h": plot["height"]}
+                boxes = plot["boxes"]
+                kinds = {b["what"] for b in boxes}
+                if not {"title", "xlabel", "xtick", "ytick"} <= kinds:
+                    problems.append(f"{where}: drew only {sorted(kinds)}")
+                for b in boxes:
+                    if not _inside(b, canvas):
+                        problems.append(f"{where}: {b['what']} {b['text']!r} leaves the canvas")
+                    if b["what"] == "title" and b["text"] != plot["title"]:
+                        problems.append(f"{where}: title cut to {b['text']!r}")
+                for i, a in enumerate(boxes):
+                    for b in boxes[i + 1 :]:
+                        if _overlap(a, b):
+                            problems.append(f"{where}: {a['text']!r} overlaps {b['text']!r}")
+            viewport = {"x": 0, "y": 0, "w": w, "h": h}
+            for e in page.evaluate(ELEMENT_BOXES, ["#run", "#estop", "#stop", "#reset"]):
+                if not _inside(e, viewport):
+                    problems.append(f"{w}×{h}: {e['sel']} not in the first viewport: {e}")
+            toolbar = page.evaluate(ELEMENT_BOXES, [".chart-toolbar"])[0]
+            for e in page.evaluate(ELEMENT_BOXES, [".chart-toolbar button", "#span-label"]):
+                if e["cut"] or not _inside(e, toolbar):
+                    problems.append(f"{w}×{h}: toolbar {e['text']!r} clipped: {e}")
+            page.locator("#runs-card").scroll_into_view_if_needed()
+            wrap = page.evaluate(ELEMENT_BOXES, ["#runs-card .table-wrap"])[0]
+            buttons = page.evaluate(ELEMENT_BOXES, ["#runs-body .run-actions .small"])
+            assert buttons, "no run listed"
+            for e in buttons:
+                if e["cut"] or not _inside(e, wrap) or e["w"] < 30:
+                    problems.append(f"{w}×{h}: runs button {e['text']!r} not whole: {e}")
+            line_px = float(page.evaluate(
+                "parseFloat(getComputedStyle(document.querySelector('#runs-body td.metrics'))"
+                ".lineHeight) || 1.2 * parseFloat(getComputedStyle("
+                "document.querySelector('#runs-body td.metrics')).fontSize)"
+            ))  # fmt: skip
+            for e in page.evaluate(ELEMENT_BOXES, ["#runs-body td.metrics"]):
+                # three lines of text plus the cell's padding (0.3 rem above and below)
+                if e["h"] > 3 * line_px + 12:
+                    problems.append(f"{w}×{h}: metrics on {e['h'] / line_px:.1f} lines")
+        assert not problems, "\n".join(problems)
+        assert c.errors == []
+    finally:
+        c.close()
+
+
+def start_run(operator: Console, api: httpx.Client, attempts: int = 5) -> int:
     """Press Run (from IDLE, resetting a FAULT or ESTOP first); returns the recorded run id.
 
     On this shared test machine the loop may be starved into a FAULT right at the start (the
@@ -399,24 +592,36 @@ def test_space_bar_estop_stops_the_run_within_one_second(
     operator: Console, api: httpx.Client, screenshots: Path
 ) -> None:
     operator.page.fill("#run-duration", "")
-    start_run(operator, api)
+    run_id = start_run(operator, api)
     page = operator.page
-    # Focus the Run button: space must e-stop, never click the focused button.
-    page.focus("#run")
-    start = time.monotonic()
+    estops: list[str] = []
+    page.on("request", lambda r: estops.append(r.url) if r.url.endswith("/api/estop") else None)
+    # A space typed in a number field is a space in a text box: no E-STOP (issue 14 item 6).
+    page.focus("#run-duration")
     page.keyboard.press("Space")
+    # Focus a button (Pause: always enabled): space must e-stop, never click the focused
+    # button (Run itself is disabled while running).
+    page.focus("#pause")
+    assert page.evaluate("document.activeElement.id") == "pause"
+    start = time.monotonic()
+    with page.expect_response(lambda r: r.url.endswith("/api/estop")):
+        page.keyboard.press("Space")
     elapsed = wait_server(api, lambda a: server_mode(a) == "ESTOP", 1.0, "ESTOP after space")
     assert time.monotonic() - start < 1.0, elapsed
+    # Requests go out in order: had the space in the field sent one, it would be listed first.
+    assert len(estops) == 1, estops
+    expect(page.locator("#pause")).to_have_attribute("aria-pressed", "false")
     expect(page.locator("#mode-text")).to_have_text("ESTOP")
     state = api.get("/api/state").json()
     assert state["sample"]["torque"] == 0.0
+    # A run cannot start again until reset: Run is disabled, Reset is the way on.
+    expect(page.locator("#run")).to_be_disabled()
+    expect(page.locator("#reset")).to_be_enabled()
+    expect(page.locator("#stop")).to_be_disabled()
     page.screenshot(path=str(screenshots / "05-estop.png"))
-    # A run cannot start again until reset: the server refuses and the page says why.
-    # (Chromium logs the refused request as a console error: expected here, so not kept.)
-    with page.expect_console_message(lambda m: "409" in m.text) as refused:
-        page.click("#run")
-    operator.errors.remove(refused.value.text)
-    expect(page.locator("#toast.show.error")).to_be_visible()
+    # The run is listed as ended by the E-STOP, not as complete.
+    row = page.locator(f"#runs-body tr[data-run-id='{run_id}']")
+    expect(row.locator("td.run-end")).to_contain_text("E-STOP")
     assert server_mode(api) == "ESTOP"
 
 
@@ -608,29 +813,100 @@ def test_chart_ticks_give_a_scale_and_titles_leave_room_for_the_legend(
         assert np.allclose(steps, steps[0])
         mantissa = steps[0] / 10 ** np.floor(np.log10(steps[0]))
         assert any(np.isclose(mantissa, m) for m in (1, 2, 2.5, 5)), t
-    # A 560-px chart with a long title and a three-entry legend: the title is shortened,
-    # and the title, its unit and the legend fit side by side in the plot's width.
+    # A 560-px chart with a long title and a three-entry legend: they do not fit on one line,
+    # so the legend takes a line of its own; the title is whole and nothing overlaps.
     fit = page.evaluate(
         """async () => {
-          const { SampleRing, StripChart } = await import('/js/chart.js');
+          const { SampleRing, StripChart, overlaps } = await import('/js/chart.js');
           const c = document.getElementById('c');
-          c.style.width = '560px';
           const ring = new SampleRing(100);
           ring.setFields(['t', 'a', 'b', 'c']);
           ring.push([[0, 0.1, 0.2, 0.3], [1, 0.2, 0.3, 0.4]]);
-          const chart = new StripChart(c, {
-            title: 'Hub angle, tip angle and reference', unit: 'rad', minSpan: 0.2,
-            series: ['a', 'b', 'c'].map(k => ({ key: k, label: k, color: '#00f' })),
-          });
-          chart.draw(ring, 0, 1);
-          const ctx = chart.ctx;
-          ctx.font = `600 ${chart.font}`;
-          const title = chart.fitted.text;
-          const titleW = ctx.measureText(title).width;
-          ctx.font = chart.smallFont;
-          const unitW = ctx.measureText('[rad]').width + 8;
-          return { title, used: titleW + unitW + chart.legendRoom, width: chart.plotRect.w };
+          const out = {};
+          for (const width of [560, 800]) {
+            c.style.width = `${width}px`;
+            const chart = new StripChart(c, {
+              title: 'Hub angle, tip angle and reference', unit: 'rad', minSpan: 0.2,
+              series: ['a', 'b', 'c'].map(k => ({ key: k, label: k, color: '#00f' })),
+            });
+            chart.draw(ring, 0, 1);
+            const b = chart.boxes;
+            out[width] = {
+              rows: chart.legendRows,
+              title: b.find(x => x.what === 'title').text,
+              legend: b.filter(x => x.what === 'legend').length,
+              overlapping: b.flatMap((x, i) => b.slice(i + 1).filter(y => overlaps(x, y))).length,
+              outside: b.filter(x => x.x < 0 || x.y < 0 || x.x + x.w > chart.width
+                || x.y + x.h > chart.height).length,
+            };
+          }
+          return out;
         }"""
     )
-    assert fit["title"].endswith("…") and fit["title"].startswith("Hub angle")
-    assert fit["used"] <= fit["width"], fit
+    # At 560 px: title (~260 px) + unit + legend (3 × ~100 px) exceed the ~480-px plot width.
+    assert fit["560"]["rows"] == 2 and fit["800"]["rows"] == 1, fit
+    for f in fit.values():
+        assert f["title"] == "Hub angle, tip angle and reference", f
+        assert f["legend"] == 3 and f["overlapping"] == 0 and f["outside"] == 0, f
+
+
+# Synthetic run records (RunMeta summaries and one run's metadata) through the Runs panel's
+# own functions: how a run ended and what its caption says.
+RUN_TEXTS = """async () => {
+  const { endState, metricsSummary, recordedDuration, runCaption } = await import('/js/runs.js');
+  const base = { id: 1, started_at: 1000, end_reason: '' };
+  const runs = {
+    complete: { ...base, status: 'complete', end_reason: 'run complete' },
+    fault: { ...base, status: 'faulted', end_reason: 'tip deflection limit' },
+    estop: { ...base, status: 'estopped', end_reason: 'e-stop requested' },
+    interrupted: { ...base, status: 'interrupted', end_reason: 'server stopped' },
+    finishing: { ...base, status: 'finishing', end_reason: 'run complete' },
+  };
+  const out = Object.fromEntries(Object.entries(runs).map(([k, r]) => [k, endState(r)]));
+  const metrics = {
+    step_hub_angle: { rise_time: 0.5234, overshoot: 3.14159, settling_time: 1.2 },
+    peak_torque_nm: 2.0, peak_tip_deflection_m: 0.0123, rms_tracking_error_rad: 0.05 };
+  // A run cut short after one sample (4 s asked for): its metrics have no duration.
+  const oneSample = { ...base, status: 'faulted', requested_duration_s: 4, rows_recorded: 1,
+                      metrics: { n_samples: 1 } };
+  out.oneSample = [endState(oneSample).text, recordedDuration(oneSample)];
+  out.fourSeconds = recordedDuration({ ...base, rows_recorded: 4000, requested_duration_s: 4,
+                                       metrics: { duration_s: 3.9990000001 } });
+  out.metrics = metricsSummary({ metrics });
+  out.full = metricsSummary({ metrics }, { full: true });
+  out.tracking = metricsSummary({ metrics: { rms_tracking_error_rad: 0.0412, peak_torque_nm: 1 } });
+  out.caption = runCaption({
+    ...runs.fault,
+    controller: { name: 'strain_feedback', gains: { kp: 3, kv: 1.2, g: 1, variant: 'linear' } },
+    reference: { kind: 'step', amplitude: 0.3 },
+    events: [
+      { kind: 'gains', wall_time: 1001.25, changed: { kp: 3.4 } },
+      { kind: 'controller', wall_time: 1002.5, name: 'joint_pd', gains: { kp: 1.5, kd: 0.6 } },
+      { kind: 'reference', wall_time: 1003, reference: {} },
+    ],
+  });
+  return out;
+}"""
+
+
+def test_runs_panel_says_how_each_run_ended(module_page: Page) -> None:
+    t = module_page.evaluate(RUN_TEXTS)
+    assert (t["complete"]["text"], t["complete"]["cls"]) == ("complete", "ok")
+    assert (t["fault"]["text"], t["fault"]["cls"]) == ("FAULT", "bad")
+    assert t["fault"]["reason"] == "tip deflection limit"
+    assert t["estop"]["text"] == "E-STOP" and t["interrupted"]["text"] == "interrupted"
+    assert t["finishing"]["text"] == "finishing" and t["finishing"]["reason"] == ""
+    assert t["oneSample"] == ["FAULT", "1 sample"]
+    assert t["fourSeconds"] == "4"  # the recorded duration, to three significant figures
+    # Three significant figures; the table's cell short, the caption with the tip in mm.
+    assert t["metrics"] == "rise 0.523 s · OS 3.14 % · settle 1.2 s · peak τ 2 N·m"
+    assert t["full"] == (
+        "rise 0.523 s · OS 3.14 % · settle 1.2 s · rms err 0.05 rad · peak τ 2 N·m"
+        " · peak tip 12.3 mm"
+    )
+    assert t["tracking"] == "rms err 0.0412 rad · peak τ 1 N·m"
+    cap = t["caption"]
+    assert cap.startswith("strain feedback (kp=3, kv=1.2, g=1)")
+    # The changes with their times from the run's start (wall_time − started_at).
+    assert "changes: kp=3.4 at 1.25 s; → joint pd (kp=1.5, kd=0.6) at 2.50 s" in cap
+    assert "step 0.3 rad" in cap and "FAULT (tip deflection limit)" in cap

@@ -107,19 +107,36 @@ export class SampleRing {
   }
 }
 
-/** Base: a canvas sized to its CSS box, with plot margins and axis drawing. */
+const LINE_H = 20; // [px] one line of title or legend above the plot
+
+/** Do two boxes {x, y, w, h} overlap? */
+export function overlaps(a, b) {
+  return a.x < b.x + b.w && b.x < a.x + a.w && a.y < b.y + b.h && b.y < a.y + a.h;
+}
+
+/**
+ * Base: a canvas sized to its CSS box, with plot margins and axis drawing.
+ *
+ * Above the plot: the title and its unit at the left, the legend at the right, on one line
+ * when they fit, else the legend on a second line (the title is never cut for the legend).
+ * Every text drawn is noted in `boxes` ({what, text, x, y, w, h} in CSS px), and a tick label
+ * that would overlap another text or leave the canvas is left out: the layout can be checked.
+ */
 class CanvasPlot {
   constructor(canvas, opts = {}) {
     this.canvas = canvas;
     this.ctx = canvas.getContext("2d");
     this.margin = { left: 64, right: 12, top: 30, bottom: 26, ...(opts.margin || {}) };
+    this.baseTop = this.margin.top;
     this.title = opts.title || "";
-    this.legendRoom = 0; // [px] kept free for the legend at the right of the title line
+    this.legendRoom = 0; // [px] the legend's width along the title line
+    this.legendRows = 1; // 1: beside the title; 2: on a line of its own below it
     this.unit = opts.unit || "";
     this.font = opts.font || "15px system-ui, 'DejaVu Sans', sans-serif";
     this.smallFont = opts.smallFont || "13px system-ui, 'DejaVu Sans', sans-serif";
     this.width = 0;
     this.height = 0;
+    this.boxes = [];
   }
 
   resize() {
@@ -141,15 +158,81 @@ class CanvasPlot {
     return { x: m.left, y: m.top, w: this.width - m.left - m.right, h: this.height - m.top - m.bottom };
   }
 
+  /** Width [px] of the title and its unit. */
+  titleWidth() {
+    const ctx = this.ctx;
+    ctx.font = `600 ${this.font}`;
+    let w = ctx.measureText(this.title).width;
+    if (this.unit) {
+      ctx.font = this.smallFont;
+      w += ctx.measureText(`[${this.unit}]`).width + 8;
+    }
+    return w;
+  }
+
+  /** Decide the title lines for a legend `legendW` px wide (call after resize, before drawing). */
+  layoutTop(legendW) {
+    this.legendRoom = legendW;
+    const plotW = this.width - this.margin.left - this.margin.right;
+    const oneLine = !legendW || this.titleWidth() + 16 + legendW <= plotW;
+    this.legendRows = oneLine ? 1 : 2;
+    this.margin.top = this.baseTop + (oneLine ? 0 : LINE_H);
+  }
+
+  /** Note a text box; false (and not noted) if it overlaps one noted or leaves the canvas. */
+  place(box, { force = false } = {}) {
+    const inside = box.x >= 0 && box.y >= 0 && box.x + box.w <= this.width && box.y + box.h <= this.height;
+    if (!force && (!inside || this.boxes.some((b) => overlaps(b, box)))) return false;
+    this.boxes.push(box);
+    return true;
+  }
+
+  textBox(what, text, x, y, align, baseline, font) {
+    const ctx = this.ctx;
+    ctx.font = font;
+    const w = ctx.measureText(text).width;
+    const h = parseFloat(font.match(/(\d+(?:\.\d+)?)px/)[1]);
+    const left = align === "right" ? x - w : align === "center" ? x - w / 2 : x;
+    const top = baseline === "top" ? y : baseline === "middle" ? y - h / 2 : y - 0.8 * h;
+    return { what, text, x: left, y: top, w, h };
+  }
+
   drawFrame(x0, x1, y0, y1, { xLabel = "", hlines = [], vlines = [] } = {}) {
     const ctx = this.ctx;
     const r = this.plotRect;
+    this.boxes = [];
     ctx.clearRect(0, 0, this.width, this.height);
     ctx.fillStyle = "#ffffff";
     ctx.fillRect(r.x, r.y, r.w, r.h);
-    ctx.font = this.smallFont;
     ctx.lineWidth = 1;
+    // The title, its unit and the x label first: tick labels make way for them.
+    ctx.fillStyle = "#1f2328";
+    ctx.textAlign = "left";
+    ctx.textBaseline = "alphabetic";
+    const titleY = r.y - 9 - (this.legendRows - 1) * LINE_H;
+    const title = this.fittedTitle(this.legendRows === 1 ? r.w - this.legendRoom : r.w);
+    const tb = this.textBox("title", title, r.x, titleY, "left", "alphabetic", `600 ${this.font}`);
+    this.place(tb, { force: true });
+    ctx.fillText(title, r.x, titleY);
+    if (this.unit) {
+      const ub = this.textBox("unit", `[${this.unit}]`, r.x + tb.w + 8, titleY, "left", "alphabetic", this.smallFont);
+      this.place(ub, { force: true });
+      ctx.fillStyle = "#57606a";
+      ctx.fillText(`[${this.unit}]`, ub.x, titleY);
+    }
+    ctx.font = this.smallFont;
+    if (xLabel) {
+      ctx.fillStyle = "#57606a";
+      ctx.textBaseline = "top";
+      // Room below the tick labels: centred there; else left of the first x tick.
+      const below = this.margin.bottom >= 38;
+      const [lx, ly, align] = below ? [r.x + r.w / 2, r.y + r.h + 22, "center"] : [r.x - 6, r.y + r.h + 4, "right"];
+      ctx.textAlign = align;
+      this.place(this.textBox("xlabel", xLabel, lx, ly, align, "top", this.smallFont), { force: true });
+      ctx.fillText(xLabel, lx, ly);
+    }
     // Grid and y ticks.
+    ctx.font = this.smallFont;
     ctx.textAlign = "right";
     ctx.textBaseline = "middle";
     for (const v of niceTicks(y0, y1, Math.max(2, Math.floor(r.h / 40)))) {
@@ -159,8 +242,10 @@ class CanvasPlot {
       ctx.moveTo(r.x, y);
       ctx.lineTo(r.x + r.w, y);
       ctx.stroke();
+      const text = formatTick(v, y1 - y0);
+      if (!this.place(this.textBox("ytick", text, r.x - 6, y, "right", "middle", this.smallFont))) continue;
       ctx.fillStyle = "#30363d";
-      ctx.fillText(formatTick(v, y1 - y0), r.x - 6, y);
+      ctx.fillText(text, r.x - 6, y);
     }
     ctx.textAlign = "center";
     ctx.textBaseline = "top";
@@ -171,20 +256,10 @@ class CanvasPlot {
       ctx.moveTo(x, r.y);
       ctx.lineTo(x, r.y + r.h);
       ctx.stroke();
+      const text = formatTick(v, x1 - x0);
+      if (!this.place(this.textBox("xtick", text, x, r.y + r.h + 4, "center", "top", this.smallFont))) continue;
       ctx.fillStyle = "#30363d";
-      ctx.fillText(formatTick(v, x1 - x0), x, r.y + r.h + 4);
-    }
-    if (xLabel) {
-      ctx.fillStyle = "#57606a";
-      if (this.margin.bottom >= 38) {
-        // Room below the tick labels: centred there.
-        ctx.textAlign = "center";
-        ctx.fillText(xLabel, r.x + r.w / 2, r.y + r.h + 22);
-      } else {
-        // Under the y tick labels, left of the first x tick.
-        ctx.textAlign = "right";
-        ctx.fillText(xLabel, r.x - 6, r.y + r.h + 4);
-      }
+      ctx.fillText(text, x, r.y + r.h + 4);
     }
     for (const line of hlines) {
       if (!(line.y >= y0 && line.y <= y1)) continue;
@@ -225,22 +300,9 @@ class CanvasPlot {
     }
     ctx.strokeStyle = "#8c959f";
     ctx.strokeRect(r.x + 0.5, r.y + 0.5, r.w - 1, r.h - 1);
-    // Title and unit.
-    ctx.font = `600 ${this.font}`;
-    ctx.fillStyle = "#1f2328";
-    ctx.textAlign = "left";
-    ctx.textBaseline = "alphabetic";
-    const title = this.fittedTitle(r.w - this.legendRoom);
-    ctx.fillText(title, r.x, r.y - 9);
-    if (this.unit) {
-      const tw = ctx.measureText(title).width;
-      ctx.font = this.smallFont;
-      ctx.fillStyle = "#57606a";
-      ctx.fillText(`[${this.unit}]`, r.x + tw + 8, r.y - 9);
-    }
   }
 
-  /** The title, shortened with "…" so that it and its unit fit in `room` px (cached). */
+  /** The title, shortened with "…" only if it and its unit alone do not fit in `room` px. */
   fittedTitle(room) {
     if (this.fitted?.room === room) return this.fitted.text;
     const ctx = this.ctx;
@@ -252,6 +314,7 @@ class CanvasPlot {
       return w;
     };
     const avail = room - unitWidth() - 16;
+    ctx.font = `600 ${this.font}`;
     let text = this.title;
     if (ctx.measureText(text).width > avail) {
       let words = this.title.split(" ");
@@ -285,28 +348,30 @@ class CanvasPlot {
     return r.y + r.h - ((v - y0) / (y1 - y0)) * r.h;
   }
 
+  /** The legend, right-aligned on the title line or the line below it (see layoutTop). */
   drawLegend(entries) {
     const ctx = this.ctx;
     const r = this.plotRect;
+    const y = r.y - 9;
     ctx.font = this.smallFont;
     ctx.textBaseline = "alphabetic";
     ctx.textAlign = "left";
     let x = r.x + r.w;
-    // Right-aligned along the title line.
     for (let i = entries.length - 1; i >= 0; i--) {
       const e = entries[i];
       const text = e.value === undefined ? e.label : `${e.label} ${e.value}`;
       const w = ctx.measureText(text).width;
       x -= w;
       ctx.fillStyle = "#1f2328";
-      ctx.fillText(text, x, r.y - 9);
+      ctx.fillText(text, x, y);
+      this.place(this.textBox("legend", text, x, y, "left", "alphabetic", this.smallFont), { force: true });
       x -= 20;
       ctx.strokeStyle = e.color;
       ctx.lineWidth = 3;
       ctx.setLineDash(e.dash || []);
       ctx.beginPath();
-      ctx.moveTo(x, r.y - 14);
-      ctx.lineTo(x + 15, r.y - 14);
+      ctx.moveTo(x, y - 5);
+      ctx.lineTo(x + 15, y - 5);
       ctx.stroke();
       ctx.setLineDash([]);
       x -= 14;
@@ -356,6 +421,9 @@ export class StripChart extends CanvasPlot {
 
   draw(ring, t0, t1) {
     this.resize();
+    // Room for the legend at its widest value (a stable width: the layout does not flicker).
+    const widest = `-88.${"8".repeat(this.digits)}`;
+    this.layoutTop(this.legendWidth(this.series.map((s) => ({ label: s.label, value: widest }))));
     const r = this.plotRect;
     const i0 = Math.max(0, ring.lowerBound(t0) - 1);
     const i1 = Math.min(ring.length, ring.lowerBound(t1) + 1);
@@ -376,9 +444,6 @@ export class StripChart extends CanvasPlot {
     const fixed = this.fixedRange ? this.fixedRange() : null;
     const [y0, y1] = fixed || this.range.fit(lo, hi);
     this.lastExtent = { t0, t1, y0, y1 };
-    // Room for the legend at its widest value (a stable width: the title does not flicker).
-    const widest = `-88.${"8".repeat(this.digits)}`;
-    this.legendRoom = this.legendWidth(this.series.map((s) => ({ label: s.label, value: widest })));
     this.drawFrame(t0, t1, y0, y1, { xLabel: "t [s]", hlines: this.hlines() });
     const ctx = this.ctx;
     ctx.save();
@@ -601,6 +666,7 @@ export class LinePlot extends CanvasPlot {
     const mid = (y0 + y1) / 2;
     y0 = mid - span * 0.55;
     y1 = mid + span * 0.55;
+    this.layoutTop(this.legendWidth(this.series.map((s) => ({ label: s.label }))));
     this.drawFrame(x0, x1, y0, y1, { xLabel: this.xLabel, vlines: this.vlines, hlines: this.hlines });
     const ctx = this.ctx;
     const r = this.plotRect;

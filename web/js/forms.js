@@ -29,7 +29,9 @@ function unitsOf(prop) {
 /** Flatten a property schema (anyOf with null → optional) into a field description. */
 function fieldOf(name, raw, root, required) {
   let prop = resolveRef(raw, root) || {};
-  let optional = !required;
+  // Optional means "may be null" (an empty field sends null); a field that merely has a
+  // default still needs a value once its input is cleared.
+  let optional = false;
   const variants = prop.anyOf || prop.oneOf;
   if (variants) {
     const nonNull = variants.map((v) => resolveRef(v, root)).filter((v) => v && v.type !== "null");
@@ -55,6 +57,7 @@ function fieldOf(name, raw, root, required) {
     units: unitsOf(prop),
     options: prop.enum || [],
     optional,
+    required,
     examples: prop.examples,
   };
 }
@@ -86,8 +89,9 @@ let formCounter = 0;
 
 export class SchemaForm {
   /**
-   * container: element to fill; fields: from schemaFields; onChange(name, values) after a valid
-   * edit is committed (change event / Enter).
+   * container: element to fill; fields: from schemaFields; onChange(name, value, values) once
+   * per edit: when a valid value that differs from the last one committed (or set) is
+   * committed by Enter or by leaving the field (Enter then blur is one edit, not two).
    */
   constructor(container, fields, { onChange, idPrefix = "f" } = {}) {
     this.container = container;
@@ -96,6 +100,7 @@ export class SchemaForm {
     this.inputs = new Map();
     this.prefix = `${idPrefix}${++formCounter}`;
     this.disabled = false;
+    this.committed = new Map(); // name -> the value last sent or set, as JSON
     this.render();
   }
 
@@ -198,10 +203,13 @@ export class SchemaForm {
       if (f.maxItems !== undefined && values.length > f.maxItems) return { ok: false, message: `at most ${f.maxItems} values` };
       return { ok: true, value: values };
     }
+    // A number input holding something that is no number ("abc", "1e") reads as "".
+    if (input.validity && input.validity.badInput) return { ok: false, message: "not a number" };
     const text = input.value.trim();
     if (text === "") {
       if (f.optional) return { ok: true, value: null };
-      return { ok: false, message: "required" };
+      const dflt = f.default !== undefined && f.default !== null ? ` (default ${fmtNum(f.default)})` : "";
+      return { ok: false, message: `enter a number${dflt}` };
     }
     const v = Number(text);
     if (!Number.isFinite(v)) return { ok: false, message: "not a number" };
@@ -220,7 +228,16 @@ export class SchemaForm {
   _commit(name) {
     if (this.disabled) return;
     const r = this._check(name);
-    if (r.ok) this.onChange(name, this.values());
+    if (!r.ok) return;
+    const key = JSON.stringify(r.value);
+    if (this.committed.get(name) === key) return;
+    this.committed.set(name, key);
+    this.onChange(name, r.value);
+  }
+
+  /** Forget the committed value of `name` (a send failed: the same value may be retried). */
+  uncommit(name) {
+    this.committed.delete(name);
   }
 
   setError(name, message) {
@@ -263,6 +280,7 @@ export class SchemaForm {
       if (f.type === "boolean") input.checked = Boolean(v);
       else if (f.type === "numbers") input.value = Array.isArray(v) ? v.join(", ") : "";
       else input.value = v === null || v === undefined ? "" : String(v);
+      this.committed.set(name, JSON.stringify(v ?? null));
       this.setError(name, "");
     }
   }

@@ -1,0 +1,37 @@
+// The 3D view panel: viser's client in an iframe (switched off on a weak computer, the choice
+// remembered), its frame rate paced so the charts keep theirs (see pacer.js).
+
+import { $ } from "./dom.js";
+
+const KEY = "flexlab.view3d";
+
+export class View3dPanel {
+  constructor(ctx, { pacer, pageFps }) {
+    this.ctx = ctx;
+    this.pacer = pacer;
+    $("#view-toggle").addEventListener("click", () => this.set(!ctx.state.view3d));
+    // Pace the 3D view from its first frame on (its client reads requestAnimationFrame per call).
+    $("#viser").addEventListener("load", (e) => {
+      if (e.target.getAttribute("src") !== "about:blank") pacer.attach(e.target.contentWindow);
+    });
+    setInterval(() => {
+      if (ctx.state.view3d && pacer.win && !document.hidden) pacer.adapt(pageFps());
+    }, 1000);
+  }
+
+  /** On unless this browser switched it off before. */
+  restore() {
+    this.set(localStorage.getItem(KEY) !== "off");
+  }
+
+  set(on) {
+    this.ctx.state.view3d = on;
+    localStorage.setItem(KEY, on ? "on" : "off");
+    const frame = $("#viser");
+    if (on && frame.getAttribute("src") !== "/viser/") frame.setAttribute("src", "/viser/");
+    if (!on) frame.setAttribute("src", "about:blank");
+    frame.hidden = !on;
+    $("#live").classList.toggle("no-3d", !on);
+    $("#view-toggle").textContent = on ? "Hide 3D" : "Show 3D";
+  }
+}
