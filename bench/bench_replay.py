@@ -168,7 +168,9 @@ def child(name: str, run_dir: Path, mode: str) -> None:
 
 def measure(name: str, run_dir: Path, mode: str) -> dict[str, Any]:
     cmd = [sys.executable, __file__, "--child", name, "--run", str(run_dir), "--mode", mode]
-    out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT)
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    if out.returncode != 0:
+        raise RuntimeError(f"{name} ({mode}) failed: {out.stderr[-2000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 

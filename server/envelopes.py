@@ -57,11 +57,19 @@ def _count_lines(run: RunData) -> int:
     return n
 
 
+def _write_npy_header(f: Any, shape: tuple[int, int]) -> int:
+    """An .npy header for a C-order float64 array of ``shape``; returns the data offset."""
+    header = {"descr": "<f8", "fortran_order": False, "shape": shape}
+    np.lib.format.write_array_header_2_0(f, header)
+    return f.tell()
+
+
 def ensure_sidecar(run: RunData | Path) -> Path | None:
     """Write (or reuse) the binary column file of a finished run; None while it records.
 
     Memory stays at one chunk: rows are counted first, then parsed ``CHUNK_ROWS`` at a time
-    straight into a memory-mapped (n_columns, n_rows) array.
+    and each column's slice written at its place in the (n_columns, n_rows) file with plain
+    positioned writes (a writable memory map would hold every page it dirtied resident).
     """
     if not isinstance(run, RunData):
         run = open_run(run)
@@ -79,25 +87,28 @@ def ensure_sidecar(run: RunData | Path) -> Path | None:
         n = _count_lines(run)
         width = len(run.fields)
         tmp = out.with_name(out.name + ".tmp")
-        arr = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float64, shape=(width, n))
-        k = 0
-        for chunk in run.iter_chunks(CHUNK_ROWS):
-            m = min(chunk.shape[0], n - k)
-            arr[:, k : k + m] = chunk[:m].T
-            k += m
-        arr.flush()
-        if k < n:  # malformed lines were skipped: shrink to the rows there are
-            tmp2 = out.with_name(out.name + ".tmp2")
-            small = np.lib.format.open_memmap(tmp2, mode="w+", dtype=np.float64, shape=(width, k))
-            for j in range(width):
-                small[j] = arr[j, :k]
-            small.flush()
-            del small
-            os.replace(tmp2, tmp)
-        del arr
+        k = _write_columns(run, tmp, width, n)
+        if k < n:  # malformed lines were skipped: write again with the rows there are
+            _write_columns(run, tmp, width, k)
         os.replace(tmp, out)
         info.write_text(json.dumps(stamp), encoding="utf-8")
         return out
+
+
+def _write_columns(run: RunData, path: Path, width: int, n: int) -> int:
+    """Parse the CSV into ``path`` as a (width, n) float64 .npy; returns the rows parsed."""
+    with open(path, "wb") as f:
+        offset = _write_npy_header(f, (width, n))
+        f.truncate(offset + width * n * 8)
+        fd = f.fileno()
+        k = 0
+        for chunk in run.iter_chunks(CHUNK_ROWS):
+            m = min(chunk.shape[0], n - k)
+            cols = np.ascontiguousarray(chunk[:m].T)
+            for j in range(width):
+                os.pwrite(fd, cols[j].tobytes(), offset + (j * n + k) * 8)
+            k += m
+    return k
 
 
 def column_store(run: RunData) -> FloatArray:

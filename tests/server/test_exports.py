@@ -393,3 +393,26 @@ def test_an_empty_run_answers_everywhere(tmp_path: Path) -> None:
         assert read_mcap(client.get("/api/runs/2/data.mcap").content)["samples"] == []
         past = client.get("/api/runs/1/envelope", params={"t0": 1e5})
         assert past.status_code == 200 and past.json()["n_rows"] == 0
+
+
+def test_sidecar_equals_the_csv_and_skips_a_malformed_line(data_dir: Path, tmp_path: Path) -> None:
+    """The column file holds the CSV's rows exactly; a line with a missing cell (not written
+    by this recorder, but a file may be edited) is left out, as every reader here does."""
+    import shutil
+
+    from server.envelopes import SIDECAR
+
+    run_dir = tmp_path / "run-000001"
+    shutil.copytree(data_dir / "run-000002", run_dir)
+    for stale in run_dir.glob("samples.columns.*"):
+        stale.unlink()
+    lines = (run_dir / "samples.csv").read_text().splitlines(keepends=True)
+    lines[100] = lines[100].rsplit(",", 1)[0] + "\n"  # one cell short
+    (run_dir / "samples.csv").write_text("".join(lines))
+    want = np.loadtxt(lines[1:100] + lines[101:], delimiter=",")
+    ensure_sidecar(run_dir)
+    got = np.load(run_dir / SIDECAR)
+    np.testing.assert_array_equal(got.T, want)
+    built = (run_dir / SIDECAR).stat().st_mtime_ns
+    assert ensure_sidecar(run_dir) == run_dir / SIDECAR
+    assert (run_dir / SIDECAR).stat().st_mtime_ns == built  # reused: the CSV did not change
