@@ -59,6 +59,8 @@ FloatArray = npt.NDArray[np.float64]
 
 #: A reading interval within this fraction of dt counts as nominal.
 _NOMINAL = 0.01
+#: Remainders of a non-nominal interval are tabulated in steps of dt/(2·_REST_BINS).
+_REST_BINS = 32
 #: Longest stall [periods] propagated step by step (about 3 µs each); a longer gap restarts
 #: the filter from the reading (a device's watchdog zeroes its output after 50 ms anyway, and
 #: the supervisor faults a stall long before this).
@@ -215,6 +217,20 @@ class DelayObserver:
         self._corr_mat = np.hstack([self.IminusLC, self.L])
         self._pred_mat = np.hstack([Phi, self.G])  # over [ŝ | τ | line]
         self._A, self._B = A, B
+        # Exact steps over a remainder r ∈ [−dt/2, dt/2] of a late or early reading (device
+        # clocks jitter every cycle), tabulated so the real-time path never calls expm.
+        delta = dt / (2 * _REST_BINS)
+        Phi_d, Gam_d = discretize(A, B, delta)
+        Phi_back = np.linalg.inv(Phi_d)  # e^{−Aδ}
+        fwd = [(np.eye(ns), np.zeros(ns))]
+        back = [(np.eye(ns), np.zeros(ns))]
+        for _ in range(_REST_BINS):  # Φ(kδ) = Φ(δ)Φ((k−1)δ), Γ(kδ) = Φ(δ)Γ((k−1)δ) + Γ(δ)
+            P, g = fwd[-1]
+            fwd.append((Phi_d @ P, Phi_d @ g + Gam_d[:, 0]))
+            back.append((Phi_back @ back[-1][0], np.zeros(ns)))
+        for k in range(1, _REST_BINS + 1):  # a step back: s(t−r) = Φ(−r)(s(t) − Γ(r)u)
+            back[k] = (back[k][0], -back[k][0] @ fwd[k][1])
+        self._rest_steps = back[:0:-1] + fwd  # index k + _REST_BINS for k·δ, k ∈ [−B, B]
         self._strain_pinv = np.linalg.pinv(C[1:, 1 : n + 1])  # q from strains, for priming
         self.reset()
 
@@ -298,8 +314,9 @@ class DelayObserver:
         """x̄ was predicted one period on; the reading came ``h`` [s] after the last one.
 
         The rig held the last command meanwhile: step whole periods with it (exact for the
-        stalls a loaded machine or a serial link produce), then an exact step over what is
-        left (either sign). Rare; not allocation-free.
+        stalls a loaded machine or a serial link produce), then a tabulated exact step over
+        what is left (either sign; a jittering device clock takes only this step). No expm on
+        the real-time path; a stall's whole periods allocate a little.
         """
         dt, st = self.dt, self.state
         whole = int(round(h / dt))
@@ -307,20 +324,19 @@ class DelayObserver:
             st.primed = False  # too long to trust the model: restart from the reading
             return
         held = float(st.xt[self.ns])
-        step = np.concatenate([[held], st.line])  # [u this period | commands in flight]
         x = st.xbar
-        for _ in range(whole - 1):
-            x[:] = self.Phi @ x + self.G @ step
-            step[1:] = step[:-1]
-            step[0] = held
-        st.line[:] = step[1:]
+        if whole > 1:
+            step = np.concatenate([[held], st.line])  # [u this period | commands in flight]
+            for _ in range(whole - 1):
+                x[:] = self.Phi @ x + self.G @ step
+                step[1:] = step[:-1]
+                step[0] = held
+            st.line[:] = step[1:]
         rest = h - whole * dt
-        if abs(rest) > 1e-9:
-            Phi_r, Gam_r = discretize(self._A, self._B, abs(rest))
-            if rest > 0:
-                x[:] = Phi_r @ x + Gam_r[:, 0] * held
-            else:
-                x[:] = np.linalg.solve(Phi_r, x - Gam_r[:, 0] * held)
+        k = max(-_REST_BINS, min(_REST_BINS, int(round(2 * _REST_BINS * rest / dt))))
+        if k:  # the remainder to within dt/(4·_REST_BINS): 8 µs at 1 kHz
+            Phi_r, gam_r = self._rest_steps[k + _REST_BINS]
+            x[:] = Phi_r @ x + gam_r * held
 
     # --- linear form ---------------------------------------------------------------------
     def linear_blocks(self) -> dict[str, FloatArray]:

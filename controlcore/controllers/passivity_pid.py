@@ -69,7 +69,6 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 import numpy.typing as npt
-import scipy.linalg
 from pydantic import Field
 
 from ..model import FlexLinkModel
@@ -203,8 +202,6 @@ class PassivityPID(Controller):
         self._beta = g.beta
         if g.beta > 0:
             b = g.beta
-            self._ff_A = np.array([[0.0, 1.0], [-1.0 / b**2, -2.0 / b]])
-            self._ff_B = np.array([[0.0], [1.0 / b**2]])
             self._Phi, self._Gam = self._ff_step(self.dt)
             self._Cf = (-1.0 / b**2, -2.0 / b, 1.0 / b**2)  # accel = c·x + d·u
         self._observer = build_observer(self, g)
@@ -223,11 +220,14 @@ class PassivityPID(Controller):
         return (t2 - h) / (t2 + h), 2.0 / (t2 + h)
 
     def _ff_step(self, h: float) -> tuple[tuple, tuple]:
-        """Exact (ZOH) step of the feed-forward filter over h [s]."""
-        aug = np.zeros((3, 3))
-        aug[:2, :2], aug[:2, 2:] = self._ff_A, self._ff_B
-        E = scipy.linalg.expm(aug * h)
-        return tuple(map(tuple, E[:2, :2].tolist())), (float(E[0, 2]), float(E[1, 2]))
+        """Exact (ZOH) step of the feed-forward filter 1/(βs+1)² over h [s], in closed form
+        (a double pole at −1/β: e^{Ah} = e^{−h/β}(I + h(A + I/β))), so a late reading costs
+        one exp, not an expm."""
+        b = self._beta
+        e = math.exp(-h / b)
+        phi = ((e * (1.0 + h / b), e * h), (-e * h / b**2, e * (1.0 - h / b)))
+        gam = (1.0 - e * (1.0 + h / b), e * h / b**2)
+        return phi, gam
 
     def reset(self) -> None:
         self._primed = False
@@ -275,12 +275,12 @@ class PassivityPID(Controller):
             return
         u = ref.value if self._ff_value else ref.accel
         x0, x1 = self._x0, self._x1
-        if abs(h - self.dt) <= 1e-9 * self.dt:
+        if h == self.dt:
             (p00, p01), (p10, p11) = self._Phi
             g0, g1 = self._Gam
-        else:  # a late reading (rare): the exact step over the measured interval
-            (p00, p01), (p10, p11) = (Phi := self._ff_step(h))[0]
-            g0, g1 = Phi[1]
+        else:  # a late or early reading: the exact step over the measured interval
+            (p00, p01), (p10, p11) = (step := self._ff_step(h))[0]
+            g0, g1 = step[1]
         self._x0 = p00 * x0 + p01 * x1 + g0 * u
         self._x1 = p10 * x0 + p11 * x1 + g1 * u
 

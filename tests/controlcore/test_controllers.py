@@ -710,3 +710,27 @@ def test_a_copied_or_pickled_controller_runs_like_the_original(
         want = original.update(m, RefSample(1.0))
         for c in copies:
             assert c.update(m, RefSample(1.0)) == want, k
+
+
+@pytest.mark.parametrize("name", ["strain_feedback", "passivity_pid", "lqr"])
+def test_a_jittering_clock_costs_no_matrix_exponential_on_the_real_time_path(
+    design: FlexLinkModel, name: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A device clock jitters every cycle (the emulated board: ticks up to 2.6 ms late on this
+    machine): every interval is non-nominal, so the per-interval steps must come from tables
+    and closed forms designed beforehand, never from expm (≈ 50 µs quiet, ms under load)."""
+    import scipy.linalg
+
+    from controlcore.controllers import observer
+
+    ctrl = make_controller(name, model=design, delay_s=0.0007)
+
+    def forbidden(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("expm on the real-time path")
+
+    monkeypatch.setattr(scipy.linalg, "expm", forbidden)
+    monkeypatch.setattr(observer, "discretize", forbidden)
+    m = Measurement(strains=np.zeros(3), modal=np.zeros(3), modal_rate=np.zeros(3))
+    for k, t in enumerate(_jittered_times(300)):
+        m.t, m.hub_angle = float(t), 0.2 * math.sin(5.0 * t)
+        assert math.isfinite(ctrl.update(m, RefSample(0.3))), k
