@@ -411,7 +411,8 @@ def run_metrics(result: _Run, *, settle_periods: float = 1.0) -> dict[str, Any]:
 
     Always: ``n_samples``, ``duration_s``, ``peak_torque_nm``, ``peak_tip_deflection_m`` (the
     gauge estimate; ``peak_true_tip_deflection_m`` too when the truth is there),
-    ``rms_tracking_error_rad`` (reference − encoder angle), ``final_hub_angle_rad``,
+    ``rms_tracking_error_rad`` (reference − encoder angle), ``rms_tracking_error_tip_rad``
+    (reference − estimated tip angle), ``final_hub_angle_rad``,
     ``final_tip_angle_rad``, and ``timing`` when the run carries loop timing and did not run
     in virtual time (``meta["clock"] == "virtual"``: the same spec gives the same metrics,
     whichever entry point ran it and how busy the machine was). Only samples
@@ -448,6 +449,8 @@ def run_metrics(result: _Run, *, settle_periods: float = 1.0) -> dict[str, Any]:
         out["peak_true_tip_deflection_m"] = float(np.max(np.abs(col["true_tip_deflection"])))
     err = col["reference"] - col["hub_angle"]
     out["rms_tracking_error_rad"] = float(np.sqrt(np.mean(err**2)))
+    err_tip = col["reference"] - col["tip_angle"]
+    out["rms_tracking_error_tip_rad"] = float(np.sqrt(np.mean(err_tip**2)))
     out["final_hub_angle_rad"] = float(col["hub_angle"][-1])
     out["final_tip_angle_rad"] = float(col["tip_angle"][-1])
     # Loop timing says something about a real-time run only; a virtual-time experiment's

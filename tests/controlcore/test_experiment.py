@@ -110,6 +110,8 @@ def test_run_metrics_honour_offset_and_start() -> None:
     m = res.metrics["step_true_hub_angle"]
     hand = step_metrics(res.t, res["true_hub_angle"], 0.8, initial=0.3, t_step=0.4)
     assert m["target"] == 0.8 and m["initial"] == 0.3
+    err = res["reference"] - res["tip_angle"]
+    assert res.metrics["rms_tracking_error_tip_rad"] == pytest.approx(np.sqrt(np.mean(err**2)))
     assert m["settling_time"] == pytest.approx(hand.settling_time)
     assert m["rise_time"] == pytest.approx(hand.rise_time)
     # the settling time counts from the step (0.4 s), not from the record's start
