@@ -225,12 +225,17 @@ class Lockstep:
         losses = self._wire_losses()
         self.rig.write(torque)
         seq = self.rig.last_command_seq
-        wait_until(
-            lambda: self._wire_losses() > losses or self.emu.core.cmd_seq == seq,
-            5.0,
-            "the device to answer a COMMAND",
-        )
-        if self._wire_losses() == losses:
+
+        def outcome() -> str | None:
+            # Under the emulator's lock: the device takes a COMMAND in and ticks (sends or
+            # loses its SAMPLE) in one hold of it, so both are seen or neither.
+            with self.emu.lock:
+                if self._wire_losses() > losses:
+                    return "lost"
+                return "answered" if self.emu.core.cmd_seq == seq else None
+
+        wait_until(lambda: outcome() is not None, 5.0, "the device to answer a COMMAND")
+        if outcome() == "answered":
             wait_until(lambda: self.rig.wait_echo(0.0) is not None, 5.0, "its SAMPLE")
         return self.rig.read()
 

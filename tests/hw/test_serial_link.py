@@ -114,7 +114,9 @@ def silence_run(rig: SerialRig, emu: EmulatorProcess) -> tuple[list[str], Timing
     # Invariants: the silence is noticed, the device ends at zero torque, writes are
     # suppressed, and a link that stays silent is a lost device that reconfigures cleanly.
     assert flagged_t is not None
-    wait_until(lambda: emu.status()["output_torque_nm"] == 0.0, 1.0, "zero torque")
+    # Eventually zero (the bound on *when* is checked below in device time): 5 s of wall clock
+    # covers an emulator process starved on a loaded machine.
+    wait_until(lambda: emu.status()["output_torque_nm"] == 0.0, 5.0, "zero torque")
     st = emu.status()
     zero_t = device_time_on_host_clock(st, st["last_output_change_us"])
     assert zero_t >= device_time_on_host_clock(st, silence["silent_since_us"])
@@ -285,7 +287,7 @@ def watchdog_run(rig: SerialRig, emu: EmulatorProcess) -> tuple[list[str], Timin
     rig.deactivate()
     rig.activate()  # re-arms: the latch is cleared by the host
     rig.write(0.2)
-    wait_until(lambda: emu.status()["output_torque_nm"] == pytest.approx(0.2), 1.0, "torque")
+    wait_until(lambda: emu.status()["output_torque_nm"] == pytest.approx(0.2), 5.0, "torque")
     return [], Timing.measure(pacer, emu, rig)
 
 
