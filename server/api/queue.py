@@ -109,6 +109,9 @@ class QueueOut(_Out):
     lease_ttl_s: float
     rejoin_block_s: float
     class_code_required: bool
+    store_error: str | None = Field(
+        None, description="Set while the lab database fails (the queue runs on in memory)."
+    )
     now: float = Field(description="[s] the server's clock (epoch) when this was taken.")
     version: int = Field(description="Changes whenever the queue does (for ?since=).")
     you: dict[str, Any] | None

@@ -14,7 +14,7 @@ from typing import Any
 from ..db import default_url, make_engine, migrate
 from .queue import Action, ClassQueue
 from .settings import ClassSettings
-from .sql_store import SqlStore
+from .sql_store import GuardedStore, SqlStore
 from .timer import SlotTimer
 
 __all__ = ["Classroom"]
@@ -34,7 +34,7 @@ class Classroom:
         self.url = self.settings.database_url or default_url(data_dir)
         self.engine = make_engine(self.url)
         migrate(self.engine)
-        self.store = SqlStore(self.engine, self.settings.rig_id)
+        self.store = GuardedStore(SqlStore(self.engine, self.settings.rig_id))
         self.queue.attach_store(self.store)
         self.timer = SlotTimer(self.queue, self.act)
         self._loop: asyncio.AbstractEventLoop | None = None

@@ -297,6 +297,7 @@ class ClassQueue:
                 "lease_ttl_s": c.lease_ttl_s,
                 "rejoin_block_s": c.rejoin_block_s,
                 "class_code_required": bool(c.class_code),
+                "store_error": getattr(self.store, "error", None),
                 "now": now,
                 "version": self.version,
                 "you": self._you(token, now, etas),

@@ -1,4 +1,5 @@
-"""``SqlStore``: the queue's ``QueueStore`` in the lab database (``server.db``).
+"""``SqlStore``: the queue's ``QueueStore`` in the lab database (``server.db``), and
+``GuardedStore``, which keeps the queue running when that database fails.
 
 Each call is one short transaction. The waiting list is rewritten whole on a change (a class is
 tens of rows, and a rewrite keeps positions dense whatever the move).
@@ -6,15 +7,22 @@ tens of rows, and a rewrite keeps positions dense whatever the move).
 
 from __future__ import annotations
 
+import itertools
+import logging
 from collections import defaultdict
+from typing import Any
 
 from sqlalchemy import Engine, delete, select, update
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from ..db import BlockRow, QueueEntryRow, QueueFlagsRow, SessionRow, SessionRunRow
 from .store import BlockRecord, QueueSnapshot, SessionRecord, WaitingRecord
 
-__all__ = ["SqlStore"]
+__all__ = ["SqlStore", "GuardedStore"]
+
+log = logging.getLogger("flexlab.classroom")
+_DB_ERRORS = (SQLAlchemyError, OSError)
 
 
 class SqlStore:
@@ -131,3 +139,77 @@ class SqlStore:
                 )
                 for r in rows
             ]
+
+
+class GuardedStore:
+    """A store whose failures never fail the queue: a database that goes away (disk full, a
+    server down) is logged once and reported (``error``), and the queue runs on in memory.
+
+    Sessions opened while failing get negative ids (never written); the sessions log then
+    lacks them, which the snapshot says.
+    """
+
+    def __init__(self, inner: SqlStore) -> None:
+        self.inner = inner
+        self.error: str | None = None
+        self._fake_ids = itertools.count(-1, -1)
+
+    def _failed(self, what: str, exc: Exception) -> None:
+        if self.error is None:
+            log.error("lab database: %s failed (%s); the queue goes on in memory", what, exc)
+        self.error = f"{what}: {type(exc).__name__}"
+
+    def _ok(self) -> None:
+        if self.error is not None:
+            log.warning("lab database: writing again")
+        self.error = None
+
+    def load(self, now: float) -> QueueSnapshot:
+        return self.inner.load(now)  # at start: a database that cannot load is fatal
+
+    def save_queue(self, snapshot: QueueSnapshot) -> None:
+        try:
+            self.inner.save_queue(snapshot)
+            self._ok()
+        except _DB_ERRORS as exc:
+            self._failed("saving the queue", exc)
+
+    def open_session(self, name: str, lecturer: bool, at: float) -> int:
+        try:
+            sid = self.inner.open_session(name, lecturer, at)
+            self._ok()
+            return sid
+        except _DB_ERRORS as exc:
+            self._failed("opening a session", exc)
+            return next(self._fake_ids)
+
+    def start_session(self, session_id: int, at: float) -> None:
+        self._write("starting a session", session_id, self.inner.start_session, session_id, at)
+
+    def end_session(self, session_id: int, at: float, reason: str, detail: str) -> None:
+        self._write(
+            "ending a session", session_id, self.inner.end_session, session_id, at, reason, detail
+        )
+
+    def add_run(self, session_id: int, run_id: int, operator: str | None, at: float) -> None:
+        self._write(
+            "filing a run", session_id, self.inner.add_run, session_id, run_id, operator, at
+        )
+
+    def _write(self, what: str, session_id: int, fn: Any, *args: Any) -> None:
+        if session_id < 0:
+            return  # a session the database never had
+        try:
+            fn(*args)
+            self._ok()
+        except _DB_ERRORS as exc:
+            self._failed(what, exc)
+
+    def sessions(
+        self, since: float | None = None, until: float | None = None
+    ) -> list[SessionRecord]:
+        try:
+            return self.inner.sessions(since, until)
+        except _DB_ERRORS as exc:
+            self._failed("reading the sessions log", exc)
+            return []

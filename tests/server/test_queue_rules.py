@@ -414,3 +414,33 @@ def test_preempt_and_a_direct_take_wait_for_the_stop(q: ClassQueue, clock: Clock
     assert done == ["preempted", "released"]  # the lecturer's slot end was carried out first
     assert q.operator(token) == "Bea"
     t.join(5)
+
+
+def test_a_failing_database_never_fails_the_queue(tmp_path: Path, clock: Clock) -> None:
+    """The lab database loses its tables under the server (a real SQLite error, not a stand-in):
+    joins, offers and slot ends go on in memory, the snapshot says so; it recovers after."""
+    from sqlalchemy import text
+
+    from server.classroom.sql_store import GuardedStore
+
+    engine = make_engine(default_url(tmp_path))
+    migrate(engine)
+    q = ClassQueue(CFG, lecturer_token=LECTURER, clock=clock, store=GuardedStore(SqlStore(engine)))
+    a = q.join("Alice")
+    with engine.begin() as db:
+        db.execute(text("ALTER TABLE queue_entries RENAME TO gone"))
+        db.execute(text("ALTER TABLE session_runs RENAME TO gone_runs"))
+    b = q.join("Bob")  # saving the queue fails
+    assert b["position"] == 1
+    assert "saving the queue" in q.snapshot()["store_error"]
+    q.confirm(a["token"])
+    q.note_run(3, "Alice")  # filing the run fails too
+    q.leave(a["token"])
+    clock.t += CFG.handover_s
+    assert q.snapshot()["holder"]["name"] == "Bob"
+    with engine.begin() as db:
+        db.execute(text("ALTER TABLE gone RENAME TO queue_entries"))
+        db.execute(text("ALTER TABLE gone_runs RENAME TO session_runs"))
+    q.join("Cy")
+    assert q.snapshot()["store_error"] is None
+    assert [(r.name, r.ended) for r in q.store.sessions()] == [("Alice", "left"), ("Bob", None)]
