@@ -230,7 +230,9 @@ class DelayObserver:
             back.append((Phi_back @ back[-1][0], np.zeros(ns)))
         for k in range(1, _REST_BINS + 1):  # a step back: s(t−r) = Φ(−r)(s(t) − Γ(r)u)
             back[k] = (back[k][0], -back[k][0] @ fwd[k][1])
-        self._rest_steps = back[:0:-1] + fwd  # index k + _REST_BINS for k·δ, k ∈ [−B, B]
+        # index k + _REST_BINS for k·δ, k ∈ [−B, B]; each [Φ(kδ) | Γ(kδ)] acting on [x; u]
+        self._rest_steps = [np.column_stack([P, g]) for P, g in back[:0:-1] + fwd]
+        self._xu = np.zeros(ns + 1)  # [x̄; held command], the remainder step's operand
         self._strain_pinv = np.linalg.pinv(C[1:, 1 : n + 1])  # q from strains, for priming
         self.reset()
 
@@ -335,8 +337,10 @@ class DelayObserver:
         rest = h - whole * dt
         k = max(-_REST_BINS, min(_REST_BINS, int(round(2 * _REST_BINS * rest / dt))))
         if k:  # the remainder to within dt/(4·_REST_BINS): 8 µs at 1 kHz
-            Phi_r, gam_r = self._rest_steps[k + _REST_BINS]
-            x[:] = Phi_r @ x + gam_r * held
+            xu = self._xu
+            xu[:-1] = x
+            xu[-1] = held
+            np.dot(self._rest_steps[k + _REST_BINS], xu, out=x)
 
     # --- linear form ---------------------------------------------------------------------
     def linear_blocks(self) -> dict[str, FloatArray]:
