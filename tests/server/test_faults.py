@@ -49,8 +49,9 @@ def _loop_pid(server: LiveServer) -> int:
 
 def _operator(server: LiveServer) -> httpx.Client:
     # The lecturer may operate at any time: no lease hand-over to wait for.
+    # 120 s: the first simulation spawns its worker process (seconds of imports under load).
     return httpx.Client(
-        base_url=server.url, timeout=10.0, headers={"Authorization": f"Bearer {LECTURER_TOKEN}"}
+        base_url=server.url, timeout=120.0, headers={"Authorization": f"Bearer {LECTURER_TOKEN}"}
     )
 
 
@@ -200,7 +201,13 @@ def test_storage_failures_keep_the_rig_safe_and_are_reported_once(
 ) -> None:
     data = small_disk / "runs"
     log = tmp_path / "server.log"  # off the small disk: it must stay writable
-    srv = start_server(data, log_path=log, simulate_prewarm="false", viser="false")
+    srv = start_server(
+        data,
+        log_path=log,
+        simulate_prewarm="false",
+        viser="false",
+        database_url=f"sqlite:///{tmp_path / 'lab.db'}",  # off the small disk too
+    )
     try:
         op = _operator(srv)
         # Read-only data directory: the run is refused before the loop starts.
