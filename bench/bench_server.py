@@ -232,12 +232,12 @@ def phase(
         results.append(out.get(timeout=120))
     for p in procs + ([rest] if rest else []):
         p.join(30)
-    while httpx.get(f"{url}/api/runs/{run_id}").json()["status"] != "complete":
+    while httpx.get(f"{url}/api/runs/{run_id}").json()["status"] in ("recording", "finishing"):
         time.sleep(0.1)
     meta = httpx.get(f"{url}/api/runs/{run_id}").json()
     text = httpx.get(f"{url}/api/runs/{run_id}/data.csv").text
     header, _, body = text.partition("\n")
-    names = header.split(",")
+    names = [cell.split(" [", 1)[0] for cell in header.split(",")]  # "name [unit]"
     data = np.loadtxt(body.splitlines(), delimiter=",", ndmin=2)
     running = data[:, names.index("mode")] == 1
     if running.sum() < 2:

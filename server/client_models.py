@@ -120,6 +120,7 @@ class SimulateOut(_Out):
     decimate: int
     fields: list[str]
     signals: dict[str, list[float | None]]
+    units: dict[str, str] = {}
     mode: str
     reason: str
     transitions: list[dict[str, Any]]

@@ -359,13 +359,19 @@ class SimulateRequest(_In):
 
 
 class SimulateOut(_Out):
-    """The simulated run: one array per column, final mode, metrics."""
+    """The simulated run (``controlcore.experiment.run_experiment``): one array per column,
+    final mode, metrics (``controlcore.analysis.run_metrics``)."""
 
     duration_s: float
     rate_hz: float
     decimate: int
     fields: list[str]
-    signals: dict[str, list[float | None]] = Field(description="column name → samples")
+    signals: dict[str, list[float | None]] = Field(
+        description="column name → samples (t [s] from the run's start)"
+    )
+    units: dict[str, str] = Field(
+        default_factory=dict, description='column name → SI unit ("1": dimensionless)'
+    )
     mode: str = Field(description="mode at the end (IDLE when the run completed)")
     reason: str
     transitions: list[dict[str, Any]]
