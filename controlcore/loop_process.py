@@ -417,7 +417,9 @@ class LoopProcess:
                     return self._dead_status(timing)
                 # Alive but not answering (stopped, starved): what was last known, saying so.
                 last = self._last_status or LoopStatus(alive=True, mode="FAULT", reason="")
-                return dataclasses.replace(last, reason=exc.message, timing=timing)
+                return dataclasses.replace(
+                    last, reason=exc.message, timing=timing, realtime=self._claim.to_dict()
+                )
             self._status_cache = cached
         latest = self.ring.latest() if self.ring is not None else None
         status = dataclasses.replace(
@@ -435,7 +437,13 @@ class LoopProcess:
         reason = self._note_death()
         last = self._last_status or LoopStatus(alive=False, mode="FAULT", reason=reason)
         return dataclasses.replace(
-            last, alive=False, mode="FAULT", reason=reason, timing=timing, realtime_factor=0.0
+            last,
+            alive=False,
+            mode="FAULT",
+            reason=reason,
+            timing=timing,
+            realtime_factor=0.0,
+            realtime=self._claim.to_dict(),
         )
 
     def kill(self, reason: str) -> None:
