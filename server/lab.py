@@ -17,6 +17,7 @@ at a cycle boundary), samples come back through its ring buffer.
 from __future__ import annotations
 
 import importlib.metadata
+import json
 import logging
 import sys
 import time
@@ -26,8 +27,10 @@ from typing import Any
 import numpy as np
 
 from controlcore.controllers import gain_schemas
+from controlcore.controllers.choice import ControllerChoice
 from controlcore.loop import ControlLoop, LoopCommandError
 from controlcore.loop_process import LoopProcess
+from controlcore.margins import margins
 from controlcore.safety import SafetyLimits
 from controlcore.simrig import SimRigConfig
 
@@ -114,6 +117,7 @@ class Lab:
         )
         #: Called with (run_id, operator) after every run start (the class queue's hook).
         self.run_listeners: list[Callable[[int, str | None], None]] = []
+        self._margins_cache: dict[str, Any] = {}
         self._closed = False
 
     def _limits(self) -> SafetyLimits | None:
@@ -261,8 +265,28 @@ class Lab:
         ]
 
     def controller(self) -> dict[str, Any]:
+        """The live controller and gains, with its stability margins on this rig."""
         self.status.require_alive()
-        return json_safe(self.status.get()["controller"])
+        status = self.status.get()
+        ctrl = status["controller"]
+        delay = float(status["backend"].get("transport_delay_s", 0.0) or 0.0)
+        plant = self.rig.plant_model() or self.loop.model
+        key = json.dumps([ctrl, delay, plant.params.to_dict(), plant.n_modes], sort_keys=True)
+        return json_safe({**ctrl, "margins": self._margins(key, ctrl, plant, delay)})
+
+    def _margins(self, key: str, ctrl: dict[str, Any], plant: Any, delay_s: float) -> Any:
+        """``controlcore.margins`` of the controller (cached: a scan takes ~0.15 s)."""
+        if key not in self._margins_cache:
+            try:
+                controller = ControllerChoice(**ctrl).build(self.loop.model, 1.0 / self.rate_hz,
+                                                           delay_s=delay_s)  # fmt: skip
+                found = margins(plant, controller, self.rate_hz, delay_s).to_dict()
+            except Exception as exc:  # noqa: BLE001 - margins inform; they never block a read
+                found = {"error": f"{type(exc).__name__}: {exc}"}
+            if len(self._margins_cache) > 64:
+                self._margins_cache.clear()
+            self._margins_cache[key] = found
+        return self._margins_cache[key]
 
     def reference(self) -> dict[str, Any]:
         self.status.require_alive()

@@ -59,6 +59,12 @@ class Rig:
             return functools.partial(self.sim_config.build, self.rate_hz, "realtime")
         return functools.partial(hw.make_backend, self.kind, **self._options)
 
+    def plant_model(self) -> FlexLinkModel | None:
+        """The simulated plant (all its modes), None for a hardware rig."""
+        if self.sim_config is None:
+            return None
+        return FlexLinkModel(self.sim_config.flexlink_params, self.sim_config.n_modes)
+
     def torque_limit_nm(self) -> float | None:
         """The simulated rig's torque limit [N m] (None: a hardware rig, known only to it)."""
         if self.sim_config is None:

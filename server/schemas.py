@@ -166,6 +166,11 @@ class ControllerOut(_Out):
 
     name: str = Field(examples=["strain_feedback"])
     gains: dict[str, Any] = Field(examples=[{"kp": 3.0, "kv": 1.2, "g": 1.0}])
+    margins: dict[str, Any] | None = Field(
+        None,
+        description="controlcore.margins on this rig (GET only): stable, spectral_radius, "
+        "delay_margin_s [s], gain_margin, first_flexible_mode...",
+    )
 
 
 class GainsPatch(_In):
