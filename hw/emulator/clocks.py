@@ -16,13 +16,21 @@ from __future__ import annotations
 import os
 import select
 import time
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import Any, Literal, Protocol
 
-if TYPE_CHECKING:
-    from .emulator import DeviceEmulator
+from .board import EmulatedBoard
+from .link import PtyLink
 
-__all__ = ["Clock", "TickSchedule", "run_realtime", "run_lockstep", "claim_priority"]
+__all__ = [
+    "Clock",
+    "ClockedDevice",
+    "TickSchedule",
+    "run_realtime",
+    "run_lockstep",
+    "claim_priority",
+]
 
 Clock = Literal["realtime", "virtual", "lockstep"]
 
@@ -51,6 +59,27 @@ class TickSchedule:
         return self.t0 + (now_us + period_us) / 1e6
 
 
+class ClockedDevice(Protocol):
+    """What a clock drives (``DeviceEmulator``): its board, wire and schedule, the lock they
+    share, a wake-up pipe, and the two steps a clock takes (read input, tick)."""
+
+    board: EmulatedBoard
+    wire: PtyLink
+    schedule: TickSchedule
+    rt_priority: int | None
+    rt_effective: bool  # set by the clock: whether SCHED_FIFO took effect
+    replied: bool  # set by read_input, cleared by the lockstep clock
+
+    @property
+    def lock(self) -> AbstractContextManager[Any]: ...
+    @property
+    def stopping(self) -> bool: ...
+    @property
+    def wake_fd(self) -> int: ...
+    def read_input(self, t_us: int) -> bool: ...
+    def tick_locked(self) -> None: ...
+
+
 def claim_priority(rt_priority: int | None) -> bool:
     """SCHED_FIFO for the calling (device) thread when asked and allowed: it stands in for an
     MCU. Returns whether it took effect."""
@@ -71,7 +100,7 @@ def _drain(fd: int) -> None:
         pass
 
 
-def run_realtime(emu: DeviceEmulator) -> None:
+def run_realtime(emu: ClockedDevice) -> None:
     """The device thread of the realtime clock, until ``emu`` is stopped."""
     emu.rt_effective = claim_priority(emu.rt_priority)
     board, link, sched = emu.board, emu.wire, emu.schedule
@@ -105,7 +134,7 @@ def run_realtime(emu: DeviceEmulator) -> None:
             link.flush(now)
 
 
-def _run_due_ticks(emu: DeviceEmulator, now: float) -> None:
+def _run_due_ticks(emu: ClockedDevice, now: float) -> None:
     board, sched = emu.board, emu.schedule
     behind = now - sched.next_tick_s(board.now_us, board.period_us)
     if behind > _CATCH_UP_LIMIT_S:
@@ -126,7 +155,7 @@ def _run_due_ticks(emu: DeviceEmulator, now: float) -> None:
         behind = now - sched.next_tick_s(board.now_us, board.period_us)
 
 
-def run_lockstep(emu: DeviceEmulator) -> None:
+def run_lockstep(emu: ClockedDevice) -> None:
     """The device thread of the lockstep clock, until ``emu`` is stopped."""
     emu.rt_effective = claim_priority(emu.rt_priority)
     link = emu.wire
