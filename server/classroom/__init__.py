@@ -4,7 +4,7 @@
 - ``store`` / ``sql_store``: what survives a restart (memory, or the lab database);
 - ``timer``: the one thread that wakes at the next deadline;
 - ``sessions``: the sessions log's CSV;
-- ``classroom``: all of it wired to a running lab; ``app.with_classroom`` for an app.
+- ``classroom``: all of it wired to a running lab (built in the app's lifespan).
 """
 
 from __future__ import annotations

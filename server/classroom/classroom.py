@@ -1,8 +1,8 @@
 """``Classroom``: the class queue wired to a running lab — its database, its slot timer, the
 rig's stop and home at each slot's end, the run hook, and change notices for long polls.
 
-Built after ``Lab.start()`` in the app's lifespan (``with_classroom`` does it for an app that
-does not yet), closed before ``Lab.close()``.
+Built after ``Lab.start()`` in the app's lifespan (``server.main.create_app``), closed before
+``Lab.close()``.
 """
 
 from __future__ import annotations

@@ -19,7 +19,6 @@ from typing import Any
 
 import httpx
 import pytest
-import server_harness
 from server_harness import LECTURER_TOKEN, LiveServer, start_server
 
 SLOT_S, CONFIRM_S, HANDOVER_S, TTL_S, BLOCK_S = 4.0, 4.0, 1.0, 8.0, 3.0
@@ -39,54 +38,15 @@ CLASS = {
 LECT = {"Authorization": f"Bearer {LECTURER_TOKEN}"}
 HTTP = httpx.Client(timeout=30.0)
 
-# Serves create_app's app with the class queue added (server.classroom.app.with_classroom,
-# a no-op once the server wires the queue itself). Imports inside main(): spawned children
-# re-import this file.
-SERVE_CLASS = """
-import sys
 
-
-def main():
-    import socket
-
-    import uvicorn
-
-    from server.classroom.app import with_classroom
-    from server.config import Settings
-    from server.main import create_app
-
-    settings = Settings()
-    sock = socket.socket(fileno=int(sys.argv[1]))
-    app = with_classroom(create_app(settings))
-    config = uvicorn.Config(app, log_level=settings.log_level, lifespan="on",
-                            timeout_graceful_shutdown=5)
-    try:
-        uvicorn.Server(config).run(sockets=[sock])
-    except KeyboardInterrupt:  # uvicorn re-raises Ctrl-C after its graceful shutdown
-        pass
-
-
-if __name__ == "__main__":
-    main()
-"""
-
-
-def start_class_server(data_dir: Path, script_dir: Path, **settings: str) -> LiveServer:
-    script = script_dir / "serve_class.py"
-    script.write_text(SERVE_CLASS)
-    saved = server_harness.SERVE
-    server_harness.SERVE = script  # the same harness, another entry point
-    try:
-        return start_server(data_dir, **{**CLASS, **settings})
-    finally:
-        server_harness.SERVE = saved
+def start_class_server(data_dir: Path, **settings: str) -> LiveServer:
+    """The real server (``flexlab serve``'s app: the queue is wired in its lifespan)."""
+    return start_server(data_dir, **{**CLASS, **settings})
 
 
 @pytest.fixture(scope="module")
 def srv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
-    server = start_class_server(
-        tmp_path_factory.mktemp("class-data"), tmp_path_factory.mktemp("class-bin")
-    )
+    server = start_class_server(tmp_path_factory.mktemp("class-data"))
     yield server
     assert server.stop() == 0, server.tail()
 
@@ -464,7 +424,7 @@ def test_restart_keeps_queue_sessions_and_runs(tmp_path: Path) -> None:
     # A confirm time longer than a restart on a loaded machine: Sol's offer must still be
     # open when the restarted server first answers.
     slow_confirm = {"confirm_s": "60"}
-    srv = start_class_server(data, tmp_path, **slow_confirm)
+    srv = start_class_server(data, **slow_confirm)
     url = srv.url
     try:
         p = join(url, "Pat")
@@ -481,7 +441,7 @@ def test_restart_keeps_queue_sessions_and_runs(tmp_path: Path) -> None:
         srv.proc.send_signal(signal.SIGKILL)  # a crash: no shutdown at all
         srv.proc.wait(10)
         beat.stop()
-    srv = start_class_server(data, tmp_path, **slow_confirm)
+    srv = start_class_server(data, **slow_confirm)
     url = srv.url
     try:
         snap = queue(url, tokens["Rae"])
