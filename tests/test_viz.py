@@ -123,13 +123,15 @@ def test_beam_follows_the_hub_angle_and_the_modal_coordinates(
     assert snap.hub_angle == theta
     # The hub node turns with θ: quaternion about +z.
     np.testing.assert_allclose(
-        scene._hub.wxyz, [math.cos(theta / 2), 0, 0, math.sin(theta / 2)], atol=1e-12
+        scene._nodes.hub.wxyz, [math.cos(theta / 2), 0, 0, math.sin(theta / 2)], atol=1e-12
     )
 
 
 def test_ghost_follows_the_reference_angle(scene: BeamScene) -> None:
     draw(scene, {"t": 2.0, "hub_angle": 0.1}, reference=1.2)
-    np.testing.assert_allclose(scene._ghost.wxyz, [math.cos(0.6), 0, 0, math.sin(0.6)], atol=1e-12)
+    np.testing.assert_allclose(
+        scene._nodes.ghost.wxyz, [math.cos(0.6), 0, 0, math.sin(0.6)], atol=1e-12
+    )
     assert scene.snapshot().reference == 1.2
 
 
@@ -162,7 +164,7 @@ def test_gauges_sit_on_the_beam_and_take_their_strain_colour(scene: BeamScene) -
     np.testing.assert_allclose(snap.gauge_points[:, 1], P.gauge_positions, atol=1e-6)
     assert snap.gauge_colors[0][0] > 180 > snap.gauge_colors[0][2]  # tension: red
     assert snap.gauge_colors[1][2] > 180 > snap.gauge_colors[1][0]  # compression: blue
-    np.testing.assert_array_equal(scene._gauges.colors, snap.gauge_colors)
+    np.testing.assert_array_equal(scene._nodes.gauges.colors, snap.gauge_colors)
 
 
 def test_trail_grows_while_the_tip_moves_and_fades_out_when_it_stops(scene: BeamScene) -> None:

@@ -4,7 +4,8 @@
   trail (pure numpy).
 - ``columns``: where the scene's inputs sit in a ring row, from the sample schema.
 - ``controls``: each viewer's own settings and the server-side check of every GUI value.
-- ``scene``: ``BeamScene``, the viser server, its nodes, per-viewer GUI and the render thread.
+- ``nodes``: the static rig and the beam, gauge and trail nodes (shared or a viewer's own).
+- ``scene``: ``BeamScene``, the viser server, per-viewer GUI and the render thread.
 - ``process``: ``SceneProcess``, the same scene in its own process, reading the shared ring.
 - ``relay``: the FastAPI routes (``/api/viz``, ``/viser``) and the websocket relay with its cap.
 """

@@ -37,6 +37,7 @@ from controlcore.model import FlexLinkModel
 from .columns import SceneColumns, SceneInput
 from .controls import EXAGGERATION, STRAIN_RANGE_UE, ControlSpec, ViewerPrefs
 from .geometry import BEAM_HEIGHT, BeamGeometry, BeamPose, TipTrail, quat_z
+from .nodes import add_beam, add_gauges, add_rig, add_trail, ghost_vertices
 
 __all__ = ["BeamScene", "SceneSnapshot"]
 
@@ -47,9 +48,6 @@ _STILL_M = 1e-5
 _STILL_RAD = 1e-5
 #: Server-side exaggeration (set by code, not by viewers) is allowed up to this [-].
 _MAX_SHARED_EXAGGERATION = 1000.0
-
-_BEAM_COLOR = (40, 100, 215)
-_GHOST_COLOR = (255, 140, 0)
 
 
 @dataclass(frozen=True)
@@ -151,7 +149,7 @@ class BeamScene:
         self._frames_sent = 0
         self._scene_lock = threading.Lock()  # one thread draws at a time
         self._geo = BeamGeometry(model)
-        self._build_scene()
+        self._nodes = add_rig(self._server, self._geo, self.camera_preset("oblique"))
         self._server.on_client_connect(self._add_viewer)
         self._server.on_client_disconnect(self._remove_viewer)
         self._render(SceneInput())
@@ -209,10 +207,10 @@ class BeamScene:
             n_gauges = self._geo.n_gauges
             self._geo = BeamGeometry(model)
             with self._server.atomic():
-                self._ghost_mesh.vertices = self._ghost_vertices().astype(np.float32)
-                self._clamp.position = (self._geo.hub_radius + 0.03, 0.0, BEAM_HEIGHT)
+                self._nodes.ghost_mesh.vertices = ghost_vertices(self._geo).astype(np.float32)
+                self._nodes.clamp.position = (self._geo.hub_radius + 0.03, 0.0, BEAM_HEIGHT)
                 if self._geo.n_gauges != n_gauges:
-                    self._gauges = self._add_gauges(self._server.scene)
+                    self._nodes.gauges = add_gauges(self._server.scene, self._geo)
             self._server.flush()
             with self._lock:
                 views = list(self._views.values())
@@ -270,129 +268,6 @@ class BeamScene:
         self.close()
 
     # --- the shared scene -----------------------------------------------------------------
-    def _build_scene(self) -> None:
-        s = self._server
-        s.gui.configure_theme(show_share_button=False, show_logo=False, control_width="medium")
-        s.scene.set_up_direction("+z")
-        # No shadows and no image-based lighting: both cost a lot on machines without a GPU
-        # (software WebGL spent ~20 s compiling and prefiltering the environment map at load)
-        # and show nothing about the beam. A hemisphere light keeps the shading readable.
-        s.scene.configure_default_lights(cast_shadow=False)
-        s.scene.configure_environment_map(hdri=None)
-        s.scene.add_light_hemisphere(
-            "/sky", sky_color=(255, 255, 255), ground_color=(90, 90, 100), intensity=1.2
-        )
-        position, look_at = self.camera_preset("oblique")
-        s.initial_camera.position = position
-        s.initial_camera.look_at = look_at
-        s.scene.add_grid(
-            "/ground", width=3.0, height=3.0, cell_size=0.1, section_size=0.5, plane="xy"
-        )
-        # Motor body under the hub, the hub, and a clamp block that turns with the hub.
-        s.scene.add_cylinder(
-            "/motor", radius=0.05, height=0.09, color=(60, 60, 66), position=(0.0, 0.0, 0.045)
-        )
-        self._hub = s.scene.add_frame("/hub", show_axes=False)
-        s.scene.add_cylinder(
-            "/hub/disc", radius=0.035, height=0.05, color=(150, 150, 160), position=(0, 0, 0.115)
-        )
-        self._clamp = s.scene.add_box(
-            "/hub/clamp",
-            dimensions=(0.06, 0.02, 0.045),
-            color=(90, 90, 100),
-            position=(self._geo.hub_radius + 0.03, 0.0, BEAM_HEIGHT),
-        )
-        self._add_protractor()
-        self._ghost = s.scene.add_frame("/ghost", show_axes=False)
-        self._ghost_mesh = s.scene.add_mesh_simple(
-            "/ghost/beam",
-            self._ghost_vertices(),
-            self._geo.faces,
-            color=_GHOST_COLOR,
-            opacity=0.35,
-            flat_shading=True,
-            side="double",
-            cast_shadow=False,
-            receive_shadow=False,
-        )
-        self._beam = self._add_beam(s.scene)
-        self._gauges = self._add_gauges(s.scene)
-        self._trail_handle = self._add_trail(s.scene)
-
-    def _ghost_vertices(self) -> FloatArray:
-        # Drawn 4× thicker than the beam so that it stays visible from above.
-        return self._geo.straight(width_scale=0.98, thickness_scale=4.0)
-
-    # The beam, gauge and trail nodes are made the same way for the shared scene and for a
-    # viewer's own copies (``scene`` is ``server.scene`` or ``client.scene``).
-    def _add_beam(self, scene: Any) -> Any:
-        return scene.add_mesh_simple(
-            "/beam",
-            self._geo.straight(),
-            self._geo.faces,
-            color=_BEAM_COLOR,
-            flat_shading=True,
-            side="double",
-            cast_shadow=False,
-            receive_shadow=False,
-        )
-
-    def _add_gauges(self, scene: Any) -> Any:
-        n_g = self._geo.n_gauges
-        return scene.add_point_cloud(
-            "/gauges",
-            points=np.zeros((n_g, 3), dtype=np.float32),
-            colors=np.full((n_g, 3), 235, dtype=np.uint8),
-            point_size=0.035,
-            point_shape="circle",
-            precision="float32",
-            point_shading="flat",
-        )
-
-    def _add_trail(self, scene: Any, visible: bool = True) -> Any:
-        return scene.add_line_segments(
-            "/trail",
-            points=np.zeros((1, 2, 3)),
-            colors=(255, 255, 255),
-            thickness=3.0,
-            thickness_units="screen",
-            visible=visible,
-        )
-
-    def _add_protractor(self) -> None:
-        """A ring of angle ticks on the ground: every 15°, long ticks and labels every 90°."""
-        s = self._server
-        radius = self._geo.arm + 0.12
-        segs = []
-        for k in range(24):
-            a = math.radians(15 * k)
-            inner = radius - (0.08 if k % 6 == 0 else 0.035)
-            segs.append(
-                [
-                    [inner * math.cos(a), inner * math.sin(a), 0.002],
-                    [radius * math.cos(a), radius * math.sin(a), 0.002],
-                ]
-            )
-        ring = np.linspace(0, 2 * math.pi, 97)
-        for a0, a1 in zip(ring[:-1], ring[1:], strict=True):
-            segs.append(
-                [
-                    [radius * math.cos(a0), radius * math.sin(a0), 0.002],
-                    [radius * math.cos(a1), radius * math.sin(a1), 0.002],
-                ]
-            )
-        s.scene.add_line_segments(
-            "/protractor", points=np.array(segs), colors=(110, 110, 120), thickness=0.006
-        )
-        for deg in (0, 90, 180, 270):
-            a = math.radians(deg)
-            s.scene.add_label(
-                f"/protractor/label_{deg}",
-                f"{deg if deg <= 180 else deg - 360}°",
-                position=((radius + 0.1) * math.cos(a), (radius + 0.1) * math.sin(a), 0.01),
-                font_screen_scale=1.2,
-            )
-
     # --- each viewer's own controls -------------------------------------------------------
     def _add_viewer(self, client: viser.ClientHandle) -> None:
         """Per-client GUI (viser calls this in its thread pool for every new connection)."""
@@ -487,18 +362,18 @@ class BeamScene:
                     view.ghost_hidden = None
                 else:  # an invisible client-scoped variant shadows the shared ghost
                     view.ghost_hidden = scene.add_mesh_simple(
-                        "/ghost/beam", self._ghost_vertices(), self._geo.faces, visible=False
+                        "/ghost/beam", ghost_vertices(self._geo), self._geo.faces, visible=False
                     )
             if own and view.beam is None:
-                view.beam = self._add_beam(scene)
-                view.gauges = self._add_gauges(scene)
+                view.beam = add_beam(scene, self._geo)
+                view.gauges = add_gauges(scene, self._geo)
             elif not own and view.beam is not None:
                 view.beam.remove()
                 view.gauges.remove()
                 view.beam = view.gauges = None
             wants_trail_node = own or not prefs.trail
             if wants_trail_node and view.trail is None:
-                view.trail = self._add_trail(scene, visible=prefs.trail)
+                view.trail = add_trail(scene, visible=prefs.trail)
             elif not wants_trail_node and view.trail is not None:
                 view.trail.remove()
                 view.trail = None
@@ -584,14 +459,15 @@ class BeamScene:
                 self._sent_key = key
                 self._frames_sent += 1
                 trail_points, trail_colors = self._trail.segments(geo.arm, k)
+                nodes = self._nodes
                 with self._server.atomic():
-                    self._hub.wxyz = quat_z(sample.theta)
-                    self._ghost.wxyz = quat_z(sample.reference)
-                    self._beam.vertices = pose.vertices.astype(np.float32)
-                    self._gauges.points = pose.gauge_points
-                    self._gauges.colors = pose.gauge_colors
-                    self._trail_handle.points = trail_points
-                    self._trail_handle.colors = trail_colors
+                    nodes.hub.wxyz = quat_z(sample.theta)
+                    nodes.ghost.wxyz = quat_z(sample.reference)
+                    nodes.beam.vertices = pose.vertices.astype(np.float32)
+                    nodes.gauges.points = pose.gauge_points
+                    nodes.gauges.colors = pose.gauge_colors
+                    nodes.trail.points = trail_points
+                    nodes.trail.colors = trail_colors
                 self._server.flush()
             with self._lock:
                 views = [v for v in self._views.values() if v.dirty or (send and v.beam)]
