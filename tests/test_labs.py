@@ -93,3 +93,95 @@ def test_lab2_q3_paper_preset_limit_cycles_at_1ms_defaults_hold(lab2: ModuleType
     assert robust["run"]["mode_at_end"] == "IDLE"
     assert robust["run"]["tail_torque_rms_nm"] < 0.05
     assert not math.isnan(robust["run"]["settling_time_s"])
+
+
+# --- Lab 1 -----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def lab1() -> ModuleType:
+    return _load("lab1_modes")
+
+
+def test_lab1_q1_the_servo_held_beam_rings_below_the_hub_free_modes(lab1: ModuleType) -> None:
+    out = lab1.main(["fft", "--duration", "4"])
+    assert out["mode_at_end"] == "IDLE"
+    first = out["fft_peaks_hz"]["hub_angle"][0]
+    # The servo-held model's first frequency; the FFT bin is 1/4 s = 0.25 Hz, the peak's
+    # parabola refinement puts a clean ringing within a fraction of a bin.
+    assert first == pytest.approx(out["servo_model_hz"][0], abs=0.1)
+    # A hub on a 25 N m/rad spring is softer than a clamp, so the first servo-held mode is
+    # below the clamped-free beam's 16.1725 rad/s = 2.574 Hz (docs/physics.md) and far below
+    # the hub-free 58.85 rad/s = 9.37 Hz the Model panel lists.
+    assert first < 16.1725 / (2 * math.pi)
+    assert out["hub_free_hz"][0] == pytest.approx(58.8435 / (2 * math.pi), abs=0.01)
+
+
+def test_lab1_q2_fit_of_the_papers_peaks(lab1: ModuleType) -> None:
+    out = lab1.main(["fit"])
+    # docs/physics.md: I_h ~ 0.0125 kg m^2, k ~ 26.7 N m/rad -> 1.94 / 8.77 / 17.63 Hz.
+    assert out["hub_inertia_kg_m2"] == pytest.approx(0.0125, rel=0.01)
+    assert out["stiffness_nm_per_rad"] == pytest.approx(26.7, rel=0.01)
+    assert out["predicted_hz"] == pytest.approx([1.94, 8.77, 17.63], abs=0.01)
+    errors = out["relative_error_per_peak"]
+    assert max(errors) == errors[2]  # the third peak fits worst (7.5 %)
+    # About 4.6 times Table 1's 27.059e-4 kg m^2.
+    assert out["hub_inertia_kg_m2"] / 27.059e-4 == pytest.approx(4.6, abs=0.1)
+
+
+def test_lab1_q3_the_heavier_hub_reproduces_the_papers_spectrum(lab1: ModuleType) -> None:
+    out = lab1.main(["fft", "--hub-inertia", "0.0125", "--stiffness", "26.7", "--duration", "5"])
+    # With the identified rig the FFT finds docs/physics.md's fitted 1.94 / 8.77 / 17.63 Hz:
+    # 0.1 Hz = half the 0.2 Hz bin (the light kd = 0.05 and the 1 ms delay move them less).
+    assert out["fft_peaks_hz"]["hub_angle"] == pytest.approx([1.94, 8.77, 17.63], abs=0.1)
+    model = lab1.main(["model", "--hub-inertia", "0.0125"])
+    assert model["before_hz"] == pytest.approx([9.365, 21.90, 47.28], abs=0.01)
+    # A heavier hub pins the beam's root more: every hub-free mode moves down, towards the
+    # clamped-free 2.57 / 16.13 / 45.17 Hz.
+    for before, after, clamped in zip(
+        model["before_hz"], model["after_hz"], (2.574, 16.131, 45.166), strict=True
+    ):
+        assert clamped < after < before
+
+
+# --- Lab 3 -----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def lab3() -> ModuleType:
+    return _load("lab3_passivity_weights")
+
+
+def test_lab3_q1_q2_larger_weights_bend_less_and_move_the_hub_more(lab3: ModuleType) -> None:
+    rows = lab3.main(["weights", "--weights", "0.25", "3", "--duration", "1.2"])
+    small, large = rows["k=0.25"], rows["k=3"]
+    assert small["mode_at_end"] == large["mode_at_end"] == "IDLE"
+    # The paper's trade-off: less vibration ...
+    assert large["peak_tip_deflection_m"] < 0.8 * small["peak_tip_deflection_m"]
+    # ... for more rigid motion: the hub overshoots the 1.57 rad target with the large weight
+    # (by more than 2 %), and stays below it with the small one.
+    assert large["peak_hub_angle_rad"] > 1.02 * 1.57
+    assert small["peak_hub_angle_rad"] < 1.57
+
+
+def test_lab3_q3_paper_gains_survive_0_62_ms_of_delay(lab3: ModuleType) -> None:
+    out = lab3.main(["margins", "--delays", "0.0005", "0.001"])
+    paper, robust = out["paper"], out["robust"]
+    # docs/physics.md: the paper's loop has a 0.62 ms delay margin and |lambda| = 1.003 at
+    # 1 ms; the observer-fed default designed for 1 ms has 6.3 ms.
+    assert paper["delay=0.5ms"]["stable"] and not paper["delay=1ms"]["stable"]
+    assert paper["delay=1ms"]["spectral_radius"] == pytest.approx(1.003, abs=0.001)
+    assert paper["delay=1ms"]["delay_margin_s"] == pytest.approx(0.62e-3, abs=0.02e-3)
+    # consistent with the bracket: stable at 0.5 ms, unstable at 1 ms
+    assert 0.5e-3 < paper["delay=1ms"]["delay_margin_s"] < 1e-3
+    assert robust["delay=1ms"]["stable"]
+    assert robust["delay=1ms"]["delay_margin_s"] == pytest.approx(6.3e-3, abs=0.1e-3)
+
+
+def test_lab3_q4_unmodelled_modes_halve_the_papers_delay_margin(lab3: ModuleType) -> None:
+    out = lab3.main(["modes", "--modes", "3", "5"])
+    three, five = out["3_modes"], out["5_modes"]
+    # On a plant with only the three modes the estimate models, the paper's loop has about
+    # twice the delay margin it has once modes 4 and 5 leak into the three gauges.
+    assert three["paper_0ms"]["delay_margin_s"] > 1.8 * five["paper_0ms"]["delay_margin_s"]
+    assert five["paper_0ms"]["delay_margin_s"] < 1e-3 < three["paper_0ms"]["delay_margin_s"]
+    # The observer-fed default hardly notices (its torque noise model keeps modes 4-5 out).
+    assert three["robust_1ms"]["delay_margin_s"] == pytest.approx(
+        five["robust_1ms"]["delay_margin_s"], rel=0.02
+    )
