@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
+import numpy as np
 import pytest
 
 LABS = Path(__file__).resolve().parents[1] / "docs" / "labs"
@@ -36,9 +37,9 @@ def lab2() -> ModuleType:
 
 # --- Lab 2 -----------------------------------------------------------------------------------
 def test_lab2_q1_strain_feedback_settles_first_and_bends_less(lab2: ModuleType) -> None:
-    out = lab2.main(["compare", "--duration", "2"])
+    out = lab2.main(["compare", "--duration", "2.5"])
     pd, sf = out["joint_pd"], out["strain_feedback"]
-    assert pd["mode_at_end"] == sf["mode_at_end"] == "IDLE"
+    assert sf["mode_at_end"] == "IDLE"
     # Energy argument: g·M0 feeds the beam's bending back into the hub torque, so the beam's
     # energy is drained faster: less peak deflection and an earlier 2 % settling.
     assert sf["peak_tip_deflection_m"] < 0.9 * pd["peak_tip_deflection_m"]
@@ -46,6 +47,17 @@ def test_lab2_q1_strain_feedback_settles_first_and_bends_less(lab2: ModuleType) 
     # docs/physics.md: default strain feedback settles in 1.017 s at 1 ms (with gauge noise;
     # the default rig is noise-free): 5 % covers the difference.
     assert sf["settling_time_s"] == pytest.approx(1.017, rel=0.05)
+    # After the move: joint PD's sampled loop is unstable at 1 ms (its rate feedback drives
+    # mode 4 through the delay; its delay margin is below the rig's delay), so its torque
+    # grows while strain feedback's observer-fed loop rests.
+    assert not pd["margins"]["stable"] and pd["margins"]["delay_margin_s"] < 1e-3
+    assert sf["margins"]["stable"]
+    assert pd["tail_torque_rms_nm"] > 10 * sf["tail_torque_rms_nm"]
+    # ... until the supervisor stops it (noise-free virtual-time run: deterministic), about
+    # 2.2 s in, with mode 4 (89.7 Hz on the 5-mode plant, docs/physics.md: 89 Hz) named.
+    assert pd["mode_at_end"] == "FAULT" and "chatter" in pd["reason"]
+    assert 1.5 < pd["duration_run_s"] < 2.5
+    assert "at 90 Hz" in pd["reason"] or "at 89 Hz" in pd["reason"]
 
 
 def test_lab2_q2_g_range_from_the_sampled_loop(lab2: ModuleType) -> None:
@@ -185,3 +197,20 @@ def test_lab3_q4_unmodelled_modes_halve_the_papers_delay_margin(lab3: ModuleType
     assert three["robust_1ms"]["delay_margin_s"] == pytest.approx(
         five["robust_1ms"]["delay_margin_s"], rel=0.02
     )
+
+
+def test_lab1_csv_peaks_resample_a_record_with_gaps(lab1: ModuleType, tmp_path: Path) -> None:
+    # A recorded 8 s run at 1 kHz ringing at 1.94 and 8.77 Hz, 10 % of its rows missing (the
+    # CSV keeps each row's own t): resampling on t finds the tones; reading the rows as
+    # 1 ms apart shortens the record by 10 % and raises every frequency by 1/0.9.
+    rng = np.random.default_rng(1)
+    t = np.arange(0.0, 8.0, 1e-3)
+    x = 1e-4 * np.sin(2 * np.pi * 1.94 * t) + 4e-5 * np.sin(2 * np.pi * 8.77 * t)
+    keep = np.sort(rng.choice(t.size, size=int(0.9 * t.size), replace=False))
+    path = tmp_path / "run-000001.csv"
+    rows = "\n".join(f"{a:.6f},{b:.6e}" for a, b in zip(t[keep], x[keep], strict=True))
+    path.write_text("t [s],strain_0 [1]\n" + rows + "\n")
+    out = lab1.main(["csv", str(path)])
+    assert out["gaps"] > 100
+    assert out["peaks_hz"][:2] == pytest.approx([1.94, 8.77], abs=0.03)  # half of 1/8 s bins
+    assert out["naive_peaks_hz"][0] == pytest.approx(1.94 / 0.9, abs=0.05)

@@ -8,6 +8,7 @@ servo-held model to the peaks identifies the hub inertia and the servo stiffness
     .venv/bin/python docs/labs/lab1_modes.py fft [--hub-inertia 0.0125] [--duration 10]  # Q1, Q3
     .venv/bin/python docs/labs/lab1_modes.py fit [--peaks 1.98 8.6 19.07]              # Q2
     .venv/bin/python docs/labs/lab1_modes.py model [--hub-inertia 0.0125] [--url URL]  # Q3
+    .venv/bin/python docs/labs/lab1_modes.py csv run-000001.csv [--column strain_0]    # console
 
 ``fft`` runs the console's experiment through ``run_experiment`` (the real loop, the default
 rig's 1 ms delay); ``model --url`` changes a running server's sim rig with ``PUT /api/model``
@@ -77,6 +78,35 @@ def fft(hub_inertia: float | None, stiffness: float, duration_s: float) -> dict[
     }
 
 
+def read_csv(path: str, column: str) -> tuple[np.ndarray, np.ndarray]:
+    """``t`` and one column of a recorded run's CSV (header cells ``name [unit]``)."""
+    with open(path, encoding="utf-8") as fh:
+        header = [cell.split(" [")[0].strip() for cell in fh.readline().strip().split(",")]
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    return data[:, header.index("t")], data[:, header.index(column)]
+
+
+def csv_peaks(path: str, column: str) -> dict[str, Any]:
+    """The console's CSV: FFT peaks after resampling on ``t``, and the naive FFT's (rows taken
+    as 1 ms apart), which a run with missing samples stretches."""
+    t, x = read_csv(path, column)
+    dt = 1e-3
+    gaps = int(np.count_nonzero(np.diff(t) > 1.5 * dt))
+
+    def peaks_of(samples: np.ndarray) -> list[float]:
+        spectrum = amplitude_spectrum(samples, dt, pad=4)
+        found = find_peaks(spectrum, 3, min_hz=0.5, min_separation_hz=1.0)
+        return [round(p.frequency_hz, 3) for p in found]
+
+    return {
+        "rows": int(t.size),
+        "record_s": float(t[-1] - t[0]),
+        "gaps": gaps,
+        "peaks_hz": peaks_of(uniform(t, x, dt)),
+        "naive_peaks_hz": peaks_of(x),
+    }
+
+
 def fit(peaks_hz: list[float]) -> dict[str, Any]:
     """Q2: fit (I_h, k) of the servo-held model to measured peaks."""
     out = fit_servo_rig(peaks_hz, n_modes=5).to_dict()
@@ -121,8 +151,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     m = sub.add_parser("model", help="Q3: hub-free frequencies before/after setting I_h")
     m.add_argument("--hub-inertia", type=float, default=0.0125, help="[kg m^2]")
     m.add_argument("--url", default=None, help="a running server (default: offline)")
+    c = sub.add_parser("csv", help="FFT peaks of a recorded run's CSV (resampled on t)")
+    c.add_argument("path")
+    c.add_argument("--column", default="strain_0")
     args = ap.parse_args(argv)
-    if args.command == "fft":
+    if args.command == "csv":
+        report = csv_peaks(args.path, args.column)
+    elif args.command == "fft":
         report = fft(args.hub_inertia, args.stiffness, args.duration)
     elif args.command == "fit":
         report = fit(args.peaks)

@@ -4,7 +4,7 @@ Every number comes from the product: ``run_experiment`` (the real control loop o
 simulated rig with its 1 ms transport delay), ``controlcore.analysis.margins`` (the sampled
 closed loop's eigenvalues) and, for the API question, ``POST /api/simulate``.
 
-    .venv/bin/python docs/labs/lab2_pd_vs_strain.py compare [--g 1.0] [--duration 2]  # Q1
+    .venv/bin/python docs/labs/lab2_pd_vs_strain.py compare [--g 1.0] [--duration 3]  # Q1
     .venv/bin/python docs/labs/lab2_pd_vs_strain.py margins [--g -0.3 0 1 3 3.5]     # Q2
     .venv/bin/python docs/labs/lab2_pd_vs_strain.py refused [--url http://127.0.0.1:8000]
     .venv/bin/python docs/labs/lab2_pd_vs_strain.py presets [--duration 1.5]         # Q3
@@ -24,12 +24,18 @@ KP, KV = 3.0, 1.2  # the paper's hub gains [N m/rad], [N m s/rad]
 
 
 def compare(g: float, duration_s: float) -> dict[str, Any]:
-    """Q1: joint PD (kp, kd) and strain feedback (kp, kv, g) on the same 1.57 rad step."""
+    """Q1: joint PD (kp, kd) and strain feedback (kp, kv, g) on the same 1.57 rad step, each
+    with the margins of its sampled loop at the rig's 1 ms."""
+    laws = {
+        "joint_pd": {"kp": KP, "kd": KV},
+        "strain_feedback": {"kp": KP, "kv": KV, "g": g},
+    }
     return {
-        "joint_pd": run_step("joint_pd", {"kp": KP, "kd": KV}, duration_s=duration_s),
-        "strain_feedback": run_step(
-            "strain_feedback", {"kp": KP, "kv": KV, "g": g}, duration_s=duration_s
-        ),
+        name: {
+            **run_step(name, gains, duration_s=duration_s),
+            "margins": loop_margins(name, gains),
+        }
+        for name, gains in laws.items()
     }
 
 
@@ -84,7 +90,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     sub = ap.add_subparsers(dest="command", required=True)
     c = sub.add_parser("compare", help="Q1: joint PD vs strain feedback on a step")
     c.add_argument("--g", type=float, default=1.0, help="strain feedback gain [-]")
-    c.add_argument("--duration", type=float, default=2.0, help="[s] of virtual time")
+    c.add_argument("--duration", type=float, default=3.0, help="[s] of virtual time")
     m = sub.add_parser("margins", help="Q2: sampled-loop margins against g")
     m.add_argument("--g", type=float, nargs="+", default=[-0.3, 0.0, 1.0, 3.0, 3.5])
     r = sub.add_parser("refused", help="Q2: POST /api/simulate with g outside the bounds")
