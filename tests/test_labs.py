@@ -116,10 +116,15 @@ def lab1() -> ModuleType:
 def test_lab1_q1_the_servo_held_beam_rings_below_the_hub_free_modes(lab1: ModuleType) -> None:
     out = lab1.main(["fft", "--duration", "4"])
     assert out["mode_at_end"] == "IDLE"
-    first = out["fft_peaks_hz"]["hub_angle"][0]
-    # The servo-held model's first frequency; the FFT bin is 1/4 s = 0.25 Hz, the peak's
-    # parabola refinement puts a clean ringing within a fraction of a bin.
-    assert first == pytest.approx(out["servo_model_hz"][0], abs=0.1)
+    peaks, model = out["fft_peaks_hz"]["strain_0"], out["servo_model_hz"]
+    assert out["fft_peaks_hz"]["hub_angle"] == pytest.approx(peaks, abs=0.01)
+    first = peaks[0]
+    # The servo-held model's frequencies: the FFT bin is 1/4 s = 0.25 Hz and the peak's
+    # parabola refinement puts a clean ringing within a fraction of a bin; the model has no
+    # transport delay, and 1 ms is 9 degrees of lag in the servo's spring at 25 Hz, which
+    # moves the upper peaks by up to 2 %: 3 % covers both.
+    assert first == pytest.approx(model[0], abs=0.1)
+    assert peaks == pytest.approx(model, rel=0.03)
     # A hub on a 25 N m/rad spring is softer than a clamp, so the first servo-held mode is
     # below the clamped-free beam's 16.1725 rad/s = 2.574 Hz (docs/physics.md) and far below
     # the hub-free 58.85 rad/s = 9.37 Hz the Model panel lists.
@@ -143,7 +148,7 @@ def test_lab1_q3_the_heavier_hub_reproduces_the_papers_spectrum(lab1: ModuleType
     out = lab1.main(["fft", "--hub-inertia", "0.0125", "--stiffness", "26.7", "--duration", "5"])
     # With the identified rig the FFT finds docs/physics.md's fitted 1.94 / 8.77 / 17.63 Hz:
     # 0.1 Hz = half the 0.2 Hz bin (the light kd = 0.05 and the 1 ms delay move them less).
-    assert out["fft_peaks_hz"]["hub_angle"] == pytest.approx([1.94, 8.77, 17.63], abs=0.1)
+    assert out["fft_peaks_hz"]["strain_0"][:3] == pytest.approx([1.94, 8.77, 17.63], abs=0.1)
     model = lab1.main(["model", "--hub-inertia", "0.0125"])
     assert model["before_hz"] == pytest.approx([9.365, 21.90, 47.28], abs=0.01)
     # A heavier hub pins the beam's root more: every hub-free mode moves down, towards the

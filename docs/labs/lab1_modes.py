@@ -49,7 +49,9 @@ def hub_free_hz(hub_inertia: float | None, n_modes: int = 5) -> list[float]:
     return [float(w) / (2 * math.pi) for w in FlexLinkModel(params, n_modes).system_omegas[:3]]
 
 
-def fft(hub_inertia: float | None, stiffness: float, duration_s: float) -> dict[str, Any]:
+def fft(
+    hub_inertia: float | None, stiffness: float, duration_s: float, n_peaks: int = 4
+) -> dict[str, Any]:
     """Q1/Q3: the console's servo experiment, its FFT peaks, and the model's prediction."""
     spec = step_spec(
         "joint_pd", {"kp": stiffness, "kd": SERVO_KD}, amplitude_rad=0.2, duration_s=duration_s
@@ -61,12 +63,13 @@ def fft(hub_inertia: float | None, stiffness: float, duration_s: float) -> dict[
     peaks = {}
     for signal in ("strain_0", "hub_angle"):
         x = uniform(result.t, result[signal], dt)
-        found = find_peaks(amplitude_spectrum(x, dt, pad=4), 3, min_hz=0.5, min_separation_hz=1.0)
+        spectrum = amplitude_spectrum(x, dt, pad=4)
+        found = find_peaks(spectrum, n_peaks, min_hz=0.5, min_separation_hz=1.0)
         peaks[signal] = [round(p.frequency_hz, 3) for p in found]
     params = FlexLinkParams.paper()
     if hub_inertia is not None:
         params = params.replace(hub_inertia=hub_inertia)
-    predicted = servo_frequencies_hz(params, stiffness, SERVO_KD, 5)[:3]
+    predicted = servo_frequencies_hz(params, stiffness, SERVO_KD, 5)[:n_peaks]
     return {
         "hub_inertia_kg_m2": params.hub_inertia,
         "servo_kp_nm_per_rad": stiffness,
@@ -146,6 +149,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     f.add_argument("--hub-inertia", type=float, default=None, help="[kg m^2] (default: Table 1)")
     f.add_argument("--stiffness", type=float, default=25.0, help="servo kp [N m/rad]")
     f.add_argument("--duration", type=float, default=10.0, help="[s] (resolution 1/duration)")
+    f.add_argument("--peaks", type=int, default=4, help="how many of the largest peaks")
     g = sub.add_parser("fit", help="Q2: fit I_h and k to peaks")
     g.add_argument("--peaks", type=float, nargs="+", default=list(PAPER_PEAKS_HZ))
     m = sub.add_parser("model", help="Q3: hub-free frequencies before/after setting I_h")
@@ -158,7 +162,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.command == "csv":
         report = csv_peaks(args.path, args.column)
     elif args.command == "fft":
-        report = fft(args.hub_inertia, args.stiffness, args.duration)
+        report = fft(args.hub_inertia, args.stiffness, args.duration, args.peaks)
     elif args.command == "fit":
         report = fit(args.peaks)
     else:
