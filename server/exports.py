@@ -281,7 +281,7 @@ def _mcap_parts(run: RunData, out: IO[bytes]) -> Iterator[None]:
     from mcap.writer import CompressionType, Writer
 
     meta = export_meta(run)
-    w = Writer(_Counted(out), compression=CompressionType.LZ4)
+    w = Writer(_Counted(out), compression=CompressionType.ZSTD)  # all three viewers read zstd
     w.start(profile="", library=f"flexlab {run.meta.get('software_version', '')}".strip())
     sid = w.register_schema(
         "flexlab.Sample", "jsonschema", json.dumps(sample_json_schema(run)).encode()
