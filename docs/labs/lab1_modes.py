@@ -22,7 +22,7 @@ import math
 from typing import Any
 
 import numpy as np
-from labkit import show, step_spec
+from labkit import change_rig, show, step_spec
 
 from controlcore.analysis import amplitude_spectrum, find_peaks
 from controlcore.experiment import run_experiment
@@ -126,19 +126,13 @@ def model(hub_inertia: float, url: str | None) -> dict[str, Any]:
             "before_hz": [round(f, 3) for f in hub_free_hz(None)],
             "after_hz": [round(f, 3) for f in hub_free_hz(hub_inertia)],
         }
-    from server.client import LabClient
 
-    def system_hz(m: Any) -> list[float]:
-        plant = getattr(m, "plant", None) or {}  # the sim rig's summary (extra field)
+    def system_hz(m: dict[str, Any]) -> list[float]:
+        plant = m.get("plant") or {}  # the sim rig's summary
         return [round(w / (2 * math.pi), 3) for w in plant.get("system_omegas_rad_s", [])[:3]]
 
-    with LabClient(url) as lab:
-        before = system_hz(lab.model())
-        lab.acquire_lease("lab1")
-        try:
-            after = system_hz(lab.set_model(hub_inertia=hub_inertia))
-        finally:
-            lab.release_lease()
+    changed = change_rig(url, "lab1", hub_inertia=hub_inertia)
+    before, after = system_hz(changed["before"]), system_hz(changed["after"])
     return {"source": url + "/api/model", "before_hz": before, "after_hz": after}
 
 

@@ -8,6 +8,10 @@ estimate, against the default observer-fed design, on the rig's 1 ms transport d
     .venv/bin/python docs/labs/lab3_passivity_weights.py weights [--weights 0.25 1 3]   # Q1, Q2
     .venv/bin/python docs/labs/lab3_passivity_weights.py margins [--delays 0 0.5e-3 1e-3] # Q3
     .venv/bin/python docs/labs/lab3_passivity_weights.py modes [--modes 3 5 10]          # Q4
+    .venv/bin/python docs/labs/lab3_passivity_weights.py rig-delay --url URL --delay 0.0005
+
+``rig-delay`` changes a running server's sim rig (``PUT /api/model {"delay_s": ...}``, taking
+the lease as "lab3") and prints the live controller's margins on it (``GET /api/controller``).
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from labkit import gains_of, loop_margins, run_step, show
+from labkit import change_rig, gains_of, loop_margins, run_step, show
 
 KEYS = (
     "mode_at_end",
@@ -62,6 +66,18 @@ def modes(ns: list[int]) -> dict[str, Any]:
     return out
 
 
+def rig_delay(url: str, delay_s: float) -> dict[str, Any]:
+    """Q3 in the console: give the live rig ``delay_s`` [s]; the live controller's margins."""
+    changed = change_rig(url, "lab3", delay_s=delay_s)
+    controller = changed["controller"]
+    return {
+        "rig_delay_s": (changed["after"].get("actuator") or {}).get("delay_s"),
+        "controller": controller.get("name"),
+        "estimate": controller.get("gains", {}).get("estimate"),
+        "margins": controller.get("margins"),
+    }
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="command", required=True)
@@ -72,8 +88,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     d.add_argument("--delays", type=float, nargs="+", default=[0.0, 0.5e-3, 1e-3], help="[s]")
     m = sub.add_parser("modes", help="Q4: margins with more plant modes")
     m.add_argument("--modes", type=int, nargs="+", default=[3, 5, 10])
+    r = sub.add_parser("rig-delay", help="Q3 on a server: set the rig's delay, read margins")
+    r.add_argument("--url", required=True, help="a running server, e.g. http://127.0.0.1:8000")
+    r.add_argument("--delay", type=float, default=0.0005, help="[s] transport delay")
     args = ap.parse_args(argv)
-    if args.command == "weights":
+    if args.command == "rig-delay":
+        report = rig_delay(args.url, args.delay)
+    elif args.command == "weights":
         report = weights(args.weights, args.duration)
     elif args.command == "margins":
         report = delays(args.delays)

@@ -124,6 +124,23 @@ def api_call(url: str, method: str, path: str, body: Any = None) -> tuple[int, A
     return r.status_code, r.json()
 
 
+def change_rig(url: str, who: str, **changes: Any) -> dict[str, Any]:
+    """``PUT /api/model`` on a running server (the lease is taken as ``who`` and given back;
+    release it in the console first). Returns the model before and after, and the live
+    controller with its margins on the changed rig (``GET /api/controller``)."""
+    from server.client import LabClient
+
+    with LabClient(url) as lab:
+        before = lab.model().model_dump()
+        lab.acquire_lease(who)
+        try:
+            after = lab.set_model(**changes).model_dump()
+        finally:
+            lab.release_lease()
+        controller = lab.controller().model_dump()
+    return {"before": before, "after": after, "controller": controller}
+
+
 def show(report: Any) -> None:
     """Print a report as the labs' scripts do (JSON, numbers rounded for reading)."""
     json.dump(report, sys.stdout, indent=2, default=str)
