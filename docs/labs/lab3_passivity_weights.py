@@ -70,11 +70,12 @@ def rig_delay(url: str, delay_s: float) -> dict[str, Any]:
     """Q3 in the console: give the live rig ``delay_s`` [s]; the live controller's margins."""
     changed = change_rig(url, "lab3", delay_s=delay_s)
     controller = changed["controller"]
+    margins = {k: v for k, v in (controller.get("margins") or {}).items() if k != "eigenvalues"}
     return {
         "rig_delay_s": (changed["after"].get("actuator") or {}).get("delay_s"),
         "controller": controller.get("name"),
         "estimate": controller.get("gains", {}).get("estimate"),
-        "margins": controller.get("margins"),
+        "margins": margins,
     }
 
 
