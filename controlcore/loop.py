@@ -35,6 +35,7 @@ import numpy as np
 from .backend import Backend, BackendState
 from .controllers.base import Controller
 from .estimation import Estimator
+from .homing import ACTIVE, DONE, HomingMove, HomingOptions, describe, wait_for_end
 from .loop_commands import (
     ControllerDesigns,
     LoopCommandError,
@@ -146,6 +147,7 @@ class ControlLoop:
             "t0": 0.0,
         }
         self._backend_error = ""
+        self._homing: HomingMove | None = None  # set while a homing move runs
         ctrl_spec = controller or _DEFAULT_CONTROLLER
         self._controller = self._build_controller(ctrl_spec["name"], ctrl_spec.get("gains", {}))
         self._controller_spec = self._spec_of(self._controller)
@@ -263,18 +265,7 @@ class ControlLoop:
             )
 
         def apply() -> dict[str, Any]:
-            sup = self.supervisor
-            if sup.mode is Mode.RUNNING:
-                raise LoopCommandError("conflict", "already running")
-            if sup.mode in (Mode.FAULT, Mode.ESTOP):
-                raise LoopCommandError(
-                    "conflict", f"in {sup.mode.name} ({sup.reason}); reset first"
-                )
-            try:
-                self.backend.activate()
-            except Exception as exc:
-                sup.fault(self._t, f"backend: {exc}")
-                raise LoopCommandError("conflict", f"backend cannot activate: {exc}") from exc
+            sup = self._activate_from_idle()
             self._controller.reset()
             sup.start(self._t)
             self._run = {
@@ -287,6 +278,20 @@ class ControlLoop:
             return self.run_info()
 
         return self._submit(apply)
+
+    def _activate_from_idle(self) -> Supervisor:
+        """Loop thread, before IDLE → RUNNING: refuse other modes, activate the backend."""
+        sup = self.supervisor
+        if sup.mode is Mode.RUNNING:
+            raise LoopCommandError("conflict", "already running")
+        if sup.mode in (Mode.FAULT, Mode.ESTOP):
+            raise LoopCommandError("conflict", f"in {sup.mode.name} ({sup.reason}); reset first")
+        try:
+            self.backend.activate()
+        except Exception as exc:
+            sup.fault(self._t, f"backend: {exc}")
+            raise LoopCommandError("conflict", f"backend cannot activate: {exc}") from exc
+        return sup
 
     def stop(self) -> dict[str, Any]:
         def apply() -> dict[str, Any]:
@@ -317,8 +322,21 @@ class ControlLoop:
                 pass
             return {"mode": "ESTOP"}
 
-    def reset(self) -> dict[str, Any]:
-        """FAULT/ESTOP → IDLE; reconfigures a backend that is in ERROR."""
+    def reset(self, rig: bool = False) -> dict[str, Any]:
+        """FAULT/ESTOP → IDLE; reconfigures a backend that is in ERROR.
+
+        ``rig=True`` (a simulated rig only) also rebuilds the rig from its configuration, at
+        rest at θ = 0; on hardware it is refused (LoopCommandError "conflict", field "rig").
+        """
+        if rig:
+            factory = self.rig_factory()
+            if factory is None:
+                raise LoopCommandError(
+                    "conflict", "only a simulated rig can be reset to rest", "rig"
+                )
+            if self.supervisor.mode is Mode.RUNNING:
+                raise LoopCommandError("conflict", "stop the run before resetting the rig")
+            self.replace_backend(factory)
 
         def apply() -> dict[str, Any]:
             if self.backend.state is BackendState.ERROR:
@@ -330,9 +348,83 @@ class ControlLoop:
             self.supervisor.reset(self._t)
             self.estimator.reset()
             self._same_reading = 0
-            return {"mode": self.supervisor.mode.name}
+            return {"mode": self.supervisor.mode.name, "rig_reset": rig}
 
         return self._submit(apply)
+
+    def rig_factory(self) -> Callable[[], Backend] | None:
+        """A factory of the same simulated rig at rest at θ = 0, or None (not a sim rig)."""
+        config = getattr(self.backend, "config", None)
+        build = getattr(config, "build", None)
+        if build is None:
+            return None
+        rate, clock = self.rate_hz, getattr(self.backend, "clock", "realtime")
+        return lambda: build(rate, clock=clock)
+
+    def home(
+        self,
+        *,
+        torque_limit_nm: float = 1.0,
+        timeout_s: float | None = None,
+        wait: bool | None = None,
+    ) -> dict[str, Any]:
+        """IDLE → RUNNING (reason "homing") → IDLE "homed": a slow joint move to θ = 0.
+
+        The torque is capped at ``torque_limit_nm`` [N m] and the hub-angle limit relaxed to
+        the start angle + 0.5 rad for this move only (tip deflection, stall, oscillation and
+        e-stop stay on); FAULT "homing timed out" after ``timeout_s`` [s] (default: the
+        reference's duration + 10 s). The user's controller and reference are untouched.
+        From FAULT/ESTOP: reset() first. ``wait`` (default: in real time) blocks until the
+        move ends; in virtual time the move runs in run_for().
+        """
+        try:
+            options = HomingOptions(torque_limit_nm=torque_limit_nm, timeout_s=timeout_s)
+        except ValueError as exc:
+            field = "timeout_s" if "timeout" in str(exc) else "torque_limit_nm"
+            raise LoopCommandError("invalid", str(exc), field) from exc
+        move = HomingMove(self.model, self.dt, options)  # built here, not in the cycle
+
+        def apply() -> dict[str, Any]:
+            sup = self._activate_from_idle()
+            m = self.estimator.measurement
+            theta0 = m.hub_angle if math.isfinite(m.hub_angle) else 0.0
+            move.begin(m.t, theta0)
+            self._homing = move
+            sup.start(
+                self._t,
+                "homing",
+                hub_angle_limit_rad=max(self.limits.hub_angle_limit_rad, move.angle_limit),
+                torque_limit_nm=options.torque_limit_nm,
+            )
+            return {
+                "from_rad": theta0,
+                "duration_s": move.duration,
+                "timeout_s": move.timeout,
+                "torque_limit_nm": options.torque_limit_nm,
+                "seq": self.ring.seq,
+            }
+
+        info = self._submit(apply)
+        if wait is None:
+            wait = not self.virtual_time
+        if not wait:
+            return {"mode": "RUNNING", "reason": "homing", "homing": info}
+        return self.wait_homed(info)
+
+    def wait_homed(self, info: dict[str, Any]) -> dict[str, Any]:
+        """Block until the homing move ``info`` (from home()) ended; the end state."""
+        row = wait_for_end(
+            self.ring, self.schema, info["seq"], info["timeout_s"], int(Mode.RUNNING)
+        )
+        if row is None:  # the plant's clock fell far behind the wall clock
+            self.stop()
+        sup = self.supervisor
+        return {
+            "mode": sup.mode.name,
+            "reason": sup.reason,
+            "homing": info,
+            **describe(row, self.schema),
+        }
 
     def replace_backend(self, factory: Callable[[], Backend]) -> dict[str, Any]:
         """Swap the backend for ``factory()`` (e.g. a sim rig with new parameters); only while
@@ -477,6 +569,8 @@ class ControlLoop:
         """The reference at run time and the controller's torque (0 unless RUNNING)."""
         sup = self.supervisor
         running = sup.mode is Mode.RUNNING
+        if running and self._homing is not None:
+            return self._home_step(m)
         t_run = self._t - self._run["t0"]
         ref = self._reference.evaluate(t_run if running else 0.0)
         if not running:
@@ -490,6 +584,17 @@ class ControlLoop:
         except Exception as exc:  # noqa: BLE001
             sup.fault(self._t, f"controller error: {type(exc).__name__}: {exc}")
             return ref, 0.0
+
+    def _home_step(self, m: Measurement) -> tuple[RefSample, float]:
+        """A homing cycle: the homing law's torque, or its end (IDLE "homed" / FAULT)."""
+        move, sup = self._homing, self.supervisor
+        torque = move.update(m)
+        if move.state != ACTIVE:
+            if move.state == DONE:
+                sup.stop(self._t, DONE)
+            else:
+                sup.fault(self._t, move.state)
+        return move.ref, torque
 
     def _supervise(self, m: Measurement, ref: RefSample, wanted: float) -> float:
         """The torque allowed this cycle: limits, stall, oscillation and I²t checks."""
@@ -518,6 +623,7 @@ class ControlLoop:
         """Close the run and deactivate (safe command) once the supervisor left RUNNING."""
         if self.supervisor.mode is Mode.RUNNING:
             return
+        self._homing = None
         if self._run["end_seq"] is None and self._run["id"] > 0:
             self._run["end_seq"] = self.ring.seq
         if self.backend.state is BackendState.ACTIVE:

@@ -101,7 +101,15 @@ class LoopHandle(Protocol):
 
     def estop(self) -> dict[str, Any]: ...
 
-    def reset(self) -> dict[str, Any]: ...
+    def reset(self, rig: bool = False) -> dict[str, Any]: ...
+
+    def home(
+        self, *, torque_limit_nm: float = 1.0, timeout_s: float | None = None, wait: bool = True
+    ) -> dict[str, Any]:
+        """Slow, torque-limited joint move to θ = 0; blocks (``wait``) until IDLE "homed" or
+        FAULT ("homing timed out", or a limit that stayed on). Returns mode, reason, homing
+        {from_rad, duration_s, timeout_s, torque_limit_nm, seq}, hub_angle_rad, hub_rate_rad_s."""
+        ...
 
     def replace_backend(self, factory: Callable[[], Backend]) -> dict[str, Any]: ...
 

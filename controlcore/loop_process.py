@@ -28,11 +28,13 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
+from multiprocessing import shared_memory
 from typing import Any
 
 from . import realtime
 from .backend import Backend
 from .controllers.base import Controller
+from .homing import describe, wait_for_end
 from .loop import ControlLoop
 from .loop_commands import (
     ControllerDesigns,
@@ -54,7 +56,7 @@ __all__ = ["LoopProcess"]
 _CTX = mp.get_context("spawn")  # fork is unsafe beside uvicorn's and viser's threads
 _READ_ONLY = frozenset({"status"})  # the calls that change nothing in the loop
 _CHILD_METHODS = frozenset(
-    {"install_controller", "install_reference", "run", "stop", "estop", "reset", "status"}
+    {"install_controller", "install_reference", "run", "stop", "estop", "reset", "status", "home"}
 )
 _MODEL_TOKEN = "design-model"
 
@@ -147,6 +149,8 @@ def _serve(loop: ControlLoop, method: str, args: tuple, kwargs: dict[str, Any]) 
             raise LoopCommandError("conflict", "the controller changed meanwhile")
         # apply_to: a redesigned observer adopts the running state of the child's own.
         return loop.commit_gains(ctrl, lambda: commit.apply_to(ctrl))
+    if method == "home":
+        return loop.home(**kwargs, wait=False)  # the parent waits, on the shared ring
     if method == "replace_backend":
         result = loop.replace_backend(args[0])
         return {**result, **_ready_info(loop)}
@@ -209,6 +213,8 @@ class LoopProcess:
         self._live: dict[str, Any] = {}
         self._mirror: Controller
         self._dead_reason = ""
+        self._shm_names: tuple[str, ...] = ()
+        self._unlinked = True
         self._request = 0
         # E-stop bypasses the pipe: the child's loop checks this flag at every cycle start.
         self._estop_flag = _CTX.Value("i", 0, lock=False)
@@ -248,6 +254,8 @@ class LoopProcess:
             old_stats.close()
         self._status_cache = None
         self._dead_reason = ""
+        self._shm_names = (info["shm_name"], info["stats_shm_name"])
+        self._unlinked = False
         self._adopt(info)
 
     def _adopt(self, info: dict[str, Any]) -> None:
@@ -282,6 +290,7 @@ class LoopProcess:
         if not self._dead_reason:
             exitcode = self._proc.exitcode if self._proc is not None else None
             self._dead_reason = _death_reason(exitcode)
+            self._unlink_child_memory()
             ring = self.ring
             latest = ring.latest() if ring is not None else None
             if ring is not None and latest is not None:
@@ -292,6 +301,28 @@ class LoopProcess:
                 latest[ix["mode"]] = int(Mode.FAULT)
                 ring.append(latest)
         return self._dead_reason
+
+    def _unlink_child_memory(self) -> None:
+        """Unlink the dead child's ring and statistics segments (it cannot any more).
+
+        Only the names go: this process's mappings stay readable until the respawn closes
+        them, so the stream still gets the FAULT row. Without this a killed child leaves two
+        segments in /dev/shm and the resource tracker warns at exit.
+        """
+        if self._unlinked:
+            return
+        self._unlinked = True
+        for name in self._shm_names:
+            try:
+                segment = shared_memory.SharedMemory(name=name)
+            except FileNotFoundError:
+                continue  # the child did unlink it (a clean exit)
+            try:
+                segment.unlink()  # also drops the resource tracker's entry
+            except FileNotFoundError:
+                pass
+            finally:
+                segment.close()
 
     def _call(self, method: str, *args: Any, timeout_s: float = 5.0, **kwargs: Any) -> Any:
         with self._lock:
@@ -385,14 +416,36 @@ class LoopProcess:
         self.kill("emergency stop: loop process unresponsive, killed")
         return {"mode": "ESTOP", "killed": True}
 
-    def reset(self) -> dict[str, Any]:
+    def reset(self, rig: bool = False) -> dict[str, Any]:
         """FAULT/ESTOP → IDLE; a dead child is replaced by a new one that starts with the
-        controller, gains and reference that were live."""
+        controller, gains and reference that were live (and a fresh rig from the factory).
+        ``rig=True``: a simulated rig is also rebuilt at rest at θ = 0 (see ControlLoop)."""
         if self.alive:
-            return self._call("reset")
+            return self._call("reset", rig, timeout_s=30.0 if rig else 5.0)
         self._kwargs.update(self._live)
         self._spawn()
-        return {"mode": "IDLE", "restarted": True}
+        return {"mode": "IDLE", "restarted": True, "rig_reset": rig}
+
+    def home(
+        self, *, torque_limit_nm: float = 1.0, timeout_s: float | None = None, wait: bool = True
+    ) -> dict[str, Any]:
+        """ControlLoop.home in the child; the waiting (``wait``) is done here, on the ring."""
+        info = self._call("home", torque_limit_nm=torque_limit_nm, timeout_s=timeout_s)
+        if not wait:
+            return info
+        homing = info["homing"]
+        row = wait_for_end(
+            self.ring, self.schema, homing["seq"], homing["timeout_s"], int(Mode.RUNNING)
+        )
+        if row is None:  # the plant's clock fell far behind the wall clock
+            self.stop()
+        status = self.status()
+        return {
+            "mode": status.mode,
+            "reason": status.reason,
+            "homing": homing,
+            **describe(row, self.schema),
+        }
 
     def replace_backend(self, factory: Callable[[], Backend]) -> dict[str, Any]:
         result = self._call("replace_backend", factory, timeout_s=30.0)
@@ -466,6 +519,8 @@ class LoopProcess:
         if self._proc.is_alive():
             self._proc.kill()
             self._proc.join(2.0)
+        if self._proc.exitcode != 0:
+            self._unlink_child_memory()  # it did not get to release them itself
         self._proc = None
         if self.ring is not None:
             self.ring.close()

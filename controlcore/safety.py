@@ -254,6 +254,10 @@ class Supervisor:
         self._consecutive_overruns = 0
         self._overrun_times: collections.deque[float] = collections.deque()
         self.overruns = 0
+        # The limits of the current RUNNING spell: a homing move relaxes the hub angle and
+        # lowers the torque cap; every start() sets them again.
+        self.hub_angle_limit_rad = self.limits.hub_angle_limit_rad
+        self.torque_limit_nm = self.limits.torque_limit_nm
 
     # --- transitions ---------------------------------------------------------------------
     def _go(self, t: float, target: Mode, reason: str) -> None:
@@ -264,14 +268,28 @@ class Supervisor:
         self.mode = target
         self.reason = reason
 
-    def start(self, t: float) -> None:
-        """IDLE → RUNNING. Raises RuntimeError from FAULT/ESTOP (reset first)."""
+    def start(
+        self,
+        t: float,
+        reason: str = "run",
+        *,
+        hub_angle_limit_rad: float | None = None,
+        torque_limit_nm: float | None = None,
+    ) -> None:
+        """IDLE → RUNNING. Raises RuntimeError from FAULT/ESTOP (reset first).
+
+        ``hub_angle_limit_rad`` / ``torque_limit_nm`` [rad, N m] replace the limits for this
+        spell only (a homing move); the torque cap never exceeds ``limits.torque_limit_nm``.
+        """
         if self.mode in (Mode.FAULT, Mode.ESTOP):
             raise RuntimeError(f"cannot run in {self.mode.name} ({self.reason}); reset first")
+        lim = self.limits
+        self.hub_angle_limit_rad = hub_angle_limit_rad or lim.hub_angle_limit_rad
+        self.torque_limit_nm = min(torque_limit_nm or lim.torque_limit_nm, lim.torque_limit_nm)
         self._consecutive_overruns = 0
         self._overrun_times.clear()
         self.oscillation.reset()
-        self._go(t, Mode.RUNNING, "run")
+        self._go(t, Mode.RUNNING, reason)
 
     def stop(self, t: float, reason: str = "stop") -> None:
         if self.mode is Mode.RUNNING:
@@ -298,8 +316,8 @@ class Supervisor:
         if not m.valid:
             self.fault(t, f"unusable measurement (status {int(m.status)})")
             return 0.0
-        if abs(m.hub_angle) > lim.hub_angle_limit_rad:
-            self.fault(t, f"hub angle {m.hub_angle:.3f} rad beyond ±{lim.hub_angle_limit_rad} rad")
+        if abs(m.hub_angle) > self.hub_angle_limit_rad:
+            self.fault(t, f"hub angle {m.hub_angle:.3f} rad beyond ±{self.hub_angle_limit_rad} rad")
             return 0.0
         if abs(m.tip_deflection) > lim.tip_deflection_limit_m:
             self.fault(
@@ -310,7 +328,7 @@ class Supervisor:
         if not math.isfinite(torque):
             self.fault(t, "controller returned a non-finite torque")
             return 0.0
-        cap = lim.torque_limit_nm
+        cap = self.torque_limit_nm
         return cap if torque > cap else (-cap if torque < -cap else torque)
 
     def check_stall(self, t: float, late_s: float) -> None:
