@@ -14,110 +14,27 @@ found by binary search on ``t``). A run still recording is streamed chunk by chu
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from .run_data import CHUNK_ROWS, RunData, open_run
+from .run_data import (
+    SIDECAR,
+    RunData,
+    column_store,
+    ensure_sidecar,
+    sidecar_paths,
+)
 
-__all__ = ["Envelope", "envelope", "ensure_sidecar", "column_store", "SIDECAR"]
+# ensure_sidecar, column_store, SIDECAR and sidecar_paths live in server.run_data (reading a
+# run); they are re-exported here, where envelope users have always found them.
+__all__ = ["Envelope", "envelope", "ensure_sidecar", "column_store", "SIDECAR", "sidecar_paths"]
 
 FloatArray = npt.NDArray[np.float64]
-SIDECAR = "samples.columns.npy"
-_SIDECAR_INFO = "samples.columns.json"
-_locks: dict[Path, threading.Lock] = {}
-_locks_guard = threading.Lock()
-
-
-def _lock_for(path: Path) -> threading.Lock:
-    with _locks_guard:
-        return _locks.setdefault(path.resolve(), threading.Lock())
-
-
-def _csv_stamp(run: RunData) -> dict[str, Any]:
-    st = run.csv_path.stat()
-    return {"csv_size": st.st_size, "csv_mtime_ns": st.st_mtime_ns, "fields": run.fields}
-
-
-def _count_lines(run: RunData) -> int:
-    """Newlines after the header: the row count, or a bound when some line is malformed."""
-    n = 0
-    with open(run.csv_path, "rb") as f:
-        f.seek(run.data_offset)
-        while block := f.read(1 << 22):
-            n += block.count(b"\n")
-    return n
-
-
-def _write_npy_header(f: Any, shape: tuple[int, int]) -> int:
-    """An .npy header for a C-order float64 array of ``shape``; returns the data offset."""
-    header = {"descr": "<f8", "fortran_order": False, "shape": shape}
-    np.lib.format.write_array_header_2_0(f, header)
-    return f.tell()
-
-
-def ensure_sidecar(run: RunData | Path) -> Path | None:
-    """Write (or reuse) the binary column file of a finished run; None while it records.
-
-    Memory stays at one chunk: rows are counted first, then parsed ``CHUNK_ROWS`` at a time
-    and each column's slice written at its place in the (n_columns, n_rows) file with plain
-    positioned writes (a writable memory map would hold every page it dirtied resident).
-    """
-    if not isinstance(run, RunData):
-        run = open_run(run)
-    if not run.final:
-        return None
-    out = run.path / SIDECAR
-    info = run.path / _SIDECAR_INFO
-    with _lock_for(run.path):
-        stamp = _csv_stamp(run)
-        try:
-            if out.is_file() and json.loads(info.read_text(encoding="utf-8")) == stamp:
-                return out
-        except (OSError, ValueError):
-            pass
-        n = _count_lines(run)
-        width = len(run.fields)
-        tmp = out.with_name(out.name + ".tmp")
-        k = _write_columns(run, tmp, width, n)
-        if k < n:  # malformed lines were skipped: write again with the rows there are
-            _write_columns(run, tmp, width, k)
-        os.replace(tmp, out)
-        info.write_text(json.dumps(stamp), encoding="utf-8")
-        return out
-
-
-def _write_columns(run: RunData, path: Path, width: int, n: int) -> int:
-    """Parse the CSV into ``path`` as a (width, n) float64 .npy; returns the rows parsed."""
-    with open(path, "wb") as f:
-        offset = _write_npy_header(f, (width, n))
-        f.truncate(offset + width * n * 8)
-        fd = f.fileno()
-        k = 0
-        for chunk in run.iter_chunks(CHUNK_ROWS):
-            m = min(chunk.shape[0], n - k)
-            cols = np.ascontiguousarray(chunk[:m].T)
-            for j in range(width):
-                os.pwrite(fd, cols[j].tobytes(), offset + (j * n + k) * 8)
-            k += m
-    return k
-
-
-def column_store(run: RunData) -> FloatArray:
-    """All columns, shape (n_columns, n_rows): a read-only memory map of the sidecar for a
-    finished run, an in-memory array for one still recording."""
-    path = ensure_sidecar(run)
-    if path is None:
-        return np.ascontiguousarray(run.load().T)
-    return np.load(path, mmap_mode="r")
 
 
 @dataclass
@@ -212,8 +129,3 @@ def envelope(
     return Envelope(
         run.run_id, lo, hi, px, n, True, t[starts], t[ends], traces, units, loop_origin, duration
     )
-
-
-def sidecar_paths(run_dir: Path) -> list[Path]:
-    """The files ``ensure_sidecar`` writes in a run directory (to clean up)."""
-    return [Path(run_dir) / SIDECAR, Path(run_dir) / _SIDECAR_INFO]

@@ -31,15 +31,29 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from controlcore.loop import LoopCommandError
 
-from .lease import LeaseError
-
 __all__ = [
+    "LeaseError",
     "LabError",
     "install_error_handlers",
     "BodyLimitMiddleware",
     "error_body",
     "field_of",
 ]
+
+
+class LeaseError(Exception):
+    """A lease rule was broken.
+
+    ``code``: ``"conflict"`` (someone else holds it, 409), ``"unauthorized"`` (no token, 401),
+    ``"forbidden"`` (a token that is not the current lease, 403).
+    """
+
+    def __init__(self, code: str, message: str, holder: str | None = None) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+        self.holder = holder
+
 
 log = logging.getLogger("flexlab.server")
 

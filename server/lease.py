@@ -20,24 +20,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from .errors import LeaseError  # defined there: errors maps it, the queue raises it
+
 if TYPE_CHECKING:
     from .classroom.queue import ClassQueue, QueueConfig, Slot
 
 __all__ = ["Lease", "LeaseManager", "LeaseError"]
-
-
-class LeaseError(Exception):
-    """A lease rule was broken.
-
-    ``code``: ``"conflict"`` (someone else holds it, 409), ``"unauthorized"`` (no token, 401),
-    ``"forbidden"`` (a token that is not the current lease, 403).
-    """
-
-    def __init__(self, code: str, message: str, holder: str | None = None) -> None:
-        super().__init__(message)
-        self.code = code
-        self.message = message
-        self.holder = holder
 
 
 @dataclass(frozen=True)

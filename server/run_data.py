@@ -11,7 +11,9 @@ header is skipped too, so a file from an older or newer recorder reads the same.
 from __future__ import annotations
 
 import json
+import os
 import re
+import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +31,10 @@ __all__ = [
     "column_units",
     "parse_header",
     "CHUNK_ROWS",
+    "SIDECAR",
+    "column_store",
+    "ensure_sidecar",
+    "sidecar_paths",
 ]
 
 FloatArray = npt.NDArray[np.float64]
@@ -188,8 +194,6 @@ class RunData:
 
     def columns(self, names: Sequence[str] | None = None) -> dict[str, FloatArray]:
         """Whole columns by name (through the binary sidecar: only these columns are read)."""
-        from .envelopes import column_store
-
         store = column_store(self)
         return {n: np.asarray(store[self.col(n)]) for n in (names or self.fields)}
 
@@ -288,3 +292,98 @@ def open_run(path: Path) -> RunData:
     all_units = column_units(names)
     all_units.update(units)
     return RunData(path, meta, names, all_units, offset)
+
+
+# --- the binary column file (sidecar) of a finished run ----------------------------------
+SIDECAR = "samples.columns.npy"
+_SIDECAR_INFO = "samples.columns.json"
+_locks: dict[Path, threading.Lock] = {}
+_locks_guard = threading.Lock()
+
+
+def _lock_for(path: Path) -> threading.Lock:
+    with _locks_guard:
+        return _locks.setdefault(path.resolve(), threading.Lock())
+
+
+def _csv_stamp(run: RunData) -> dict[str, Any]:
+    st = run.csv_path.stat()
+    return {"csv_size": st.st_size, "csv_mtime_ns": st.st_mtime_ns, "fields": run.fields}
+
+
+def _count_lines(run: RunData) -> int:
+    """Newlines after the header: the row count, or a bound when some line is malformed."""
+    n = 0
+    with open(run.csv_path, "rb") as f:
+        f.seek(run.data_offset)
+        while block := f.read(1 << 22):
+            n += block.count(b"\n")
+    return n
+
+
+def _write_npy_header(f: Any, shape: tuple[int, int]) -> int:
+    """An .npy header for a C-order float64 array of ``shape``; returns the data offset."""
+    header = {"descr": "<f8", "fortran_order": False, "shape": shape}
+    np.lib.format.write_array_header_2_0(f, header)
+    return f.tell()
+
+
+def ensure_sidecar(run: RunData | Path) -> Path | None:
+    """Write (or reuse) the binary column file of a finished run; None while it records.
+
+    Memory stays at one chunk: rows are counted first, then parsed ``CHUNK_ROWS`` at a time
+    and each column's slice written at its place in the (n_columns, n_rows) file with plain
+    positioned writes (a writable memory map would hold every page it dirtied resident).
+    """
+    if not isinstance(run, RunData):
+        run = open_run(run)
+    if not run.final:
+        return None
+    out = run.path / SIDECAR
+    info = run.path / _SIDECAR_INFO
+    with _lock_for(run.path):
+        stamp = _csv_stamp(run)
+        try:
+            if out.is_file() and json.loads(info.read_text(encoding="utf-8")) == stamp:
+                return out
+        except (OSError, ValueError):
+            pass
+        n = _count_lines(run)
+        width = len(run.fields)
+        tmp = out.with_name(out.name + ".tmp")
+        k = _write_columns(run, tmp, width, n)
+        if k < n:  # malformed lines were skipped: write again with the rows there are
+            _write_columns(run, tmp, width, k)
+        os.replace(tmp, out)
+        info.write_text(json.dumps(stamp), encoding="utf-8")
+        return out
+
+
+def _write_columns(run: RunData, path: Path, width: int, n: int) -> int:
+    """Parse the CSV into ``path`` as a (width, n) float64 .npy; returns the rows parsed."""
+    with open(path, "wb") as f:
+        offset = _write_npy_header(f, (width, n))
+        f.truncate(offset + width * n * 8)
+        fd = f.fileno()
+        k = 0
+        for chunk in run.iter_chunks(CHUNK_ROWS):
+            m = min(chunk.shape[0], n - k)
+            cols = np.ascontiguousarray(chunk[:m].T)
+            for j in range(width):
+                os.pwrite(fd, cols[j].tobytes(), offset + (j * n + k) * 8)
+            k += m
+    return k
+
+
+def column_store(run: RunData) -> FloatArray:
+    """All columns, shape (n_columns, n_rows): a read-only memory map of the sidecar for a
+    finished run, an in-memory array for one still recording."""
+    path = ensure_sidecar(run)
+    if path is None:
+        return np.ascontiguousarray(run.load().T)
+    return np.load(path, mmap_mode="r")
+
+
+def sidecar_paths(run_dir: Path) -> list[Path]:
+    """The files ``ensure_sidecar`` writes in a run directory (to clean up)."""
+    return [Path(run_dir) / SIDECAR, Path(run_dir) / _SIDECAR_INFO]

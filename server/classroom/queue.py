@@ -37,8 +37,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from ..errors import LabError
-from ..lease import LeaseError
+from ..errors import LabError, LeaseError
 from .store import (
     BlockRecord,
     MemoryStore,
