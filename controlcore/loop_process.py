@@ -439,7 +439,10 @@ class LoopProcess:
         )
         if row is None:  # the plant's clock fell far behind the wall clock
             self.stop()
-        status = self.status()
+        # Ask the child itself (a loaded machine may take a while), not the cached status:
+        # the reason tells "homed" from a stop or a fault.
+        status = self._call("status", timing=False, timeout_s=10.0)
+        self._status_cache = None
         return {
             "mode": status.mode,
             "reason": status.reason,

@@ -319,9 +319,14 @@ class Lab:
         self.recorder.event("reference", seq=self.loop.ring.seq, reference=result)
         return json_safe(result)
 
-    def run(self, duration_s: float | None, operator: str | None = None) -> dict[str, Any]:
-        """IDLE → RUNNING, recorded: the files are opened before the loop is asked."""
+    def run(
+        self, duration_s: float | None, operator: str | None = None, *, home: bool = False
+    ) -> dict[str, Any]:
+        """IDLE → RUNNING, recorded: the files are opened before the loop is asked.
+        ``home``: first bring the arm to rest at θ = 0 (``home()``, blocking)."""
         self.status.require_alive()
+        if home:
+            self.home()
         with self.recording.lock:
             duration = self.recording.check_limits(duration_s)
             self.pump.drain()  # the previous run's last rows
@@ -365,15 +370,43 @@ class Lab:
         status = self.status.get(fresh=True)
         return {"mode": status["mode"], "reason": status["reason"]}
 
-    def reset(self) -> dict[str, Any]:
+    def reset(self, rig: bool = False) -> dict[str, Any]:
         """FAULT/ESTOP → IDLE; a dead loop is restarted (with the controller, gains and
-        reference that were live: the loop handle re-applies them)."""
+        reference that were live: the loop handle re-applies them). ``rig``: the simulated
+        rig is also rebuilt from its configuration, at rest at θ = 0 (409 on hardware)."""
+        if rig and not self.rig.editable:
+            raise LabError(409, "conflict", "only a simulated rig can be reset to rest", "rig")
         self.status.changed()
         with children_ignore_sigint():
-            self.loop.reset()
+            if rig and self.status.alive:
+                with self.recording.lock:
+                    if self.status.get(fresh=True)["mode"] == "RUNNING":
+                        raise LabError(409, "conflict", "stop the run before resetting the rig")
+                    # The server's own factory: the rig exactly as PUT /api/model built it.
+                    self.loop.replace_backend(self.rig.factory())
+            self.loop.reset()  # a dead loop respawns with a fresh rig anyway
         self.status.changed()
         status = self.status.get(fresh=True)
         return {"mode": status["mode"], "reason": status["reason"]}
+
+    def home(self) -> dict[str, Any]:
+        """Bring the arm to rest at θ = 0 (the loop's homing move); blocks until it ended.
+
+        Refused (409) while running, from FAULT/ESTOP (reset first), and when the move ends
+        anywhere but IDLE "homed" (the reason is in the message); 503 when the loop is down.
+        """
+        self.status.require_alive()
+        if self.status.get(fresh=True)["mode"] == "RUNNING":
+            raise LabError(409, "conflict", "stop the run before homing")
+        result = self._command(self.loop.home)
+        if result.get("mode") != "IDLE" or result.get("reason") != "homed":
+            raise LabError(
+                409,
+                "conflict",
+                f"homing ended in {result.get('mode')}: {result.get('reason')}",
+                **json_safe({k: v for k, v in result.items() if k not in ("mode", "reason")}),
+            )
+        return json_safe(result)
 
     def _last_run_id(self) -> int | None:
         active = self.recorder.active_id

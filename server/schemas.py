@@ -30,6 +30,8 @@ __all__ = [
     "RunRequest",
     "RunOut",
     "ModeOut",
+    "ResetRequest",
+    "HomeOut",
     "StateOut",
     "ModelUpdate",
     "ModelOut",
@@ -187,6 +189,38 @@ class RunRequest(_In):
 
     duration_s: float | None = Field(
         None, gt=0.0, le=3600.0, description="[s] stop by itself after this long", examples=[5.0]
+    )
+    home: bool = Field(
+        True,
+        description=(
+            "home first (as POST /api/home: slow move to θ = 0, at rest), so every run starts "
+            "from the same state; false starts from wherever the arm is"
+        ),
+    )
+
+
+class ResetRequest(_In):
+    """Leave FAULT/ESTOP; optionally put the simulated rig back at rest at θ = 0."""
+
+    rig: bool = Field(
+        False,
+        description="also rebuild the simulated rig at rest at θ = 0 (sim only; 409 on hardware)",
+    )
+
+
+class HomeOut(_Out):
+    """How the homing move ended (IDLE "homed" when it succeeded)."""
+
+    mode: str = Field(examples=["IDLE"], description="mode after the move")
+    reason: str = Field("", examples=["homed"])
+    hub_angle_rad: float | None = Field(None, description="[rad] hub angle at the end")
+    hub_rate_rad_s: float | None = Field(None, description="[rad/s] hub rate at the end")
+    homing: dict[str, Any] = Field(
+        default_factory=dict,
+        description=(
+            "the move: from_rad [rad] start angle, duration_s [s] of the minimum-jerk "
+            "reference, timeout_s [s], torque_limit_nm [N m] torque cap, seq (first sample)"
+        ),
     )
 
 
