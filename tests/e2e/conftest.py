@@ -22,7 +22,9 @@ from browser_harness import (
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    s = start_server(tmp_path_factory.mktemp("e2e"))
+    # One class-queue slot for the whole module (the default 600 s slot ends the operator's
+    # lease mid-session on a loaded machine; these tests are not about the queue).
+    s = start_server(tmp_path_factory.mktemp("e2e"), slot_s="7200")
     yield s
     code = stop_server(s)
     assert code == 0, s.tail()

@@ -395,8 +395,9 @@ def test_a_gain_edit_is_sent_once_and_bad_input_stays_in_the_page(
 
     page.on("request", on_request)
     page.on("response", lambda r: refused.append(r.status) if r.status >= 400 else None)
-    page.select_option("#controller-select", "strain_feedback")
-    expect(page.locator("#gain-status")).to_contain_text("strain feedback selected")
+    if page.input_value("#controller-select") != "strain_feedback":
+        page.select_option("#controller-select", "strain_feedback")
+        expect(page.locator("#gain-status")).to_contain_text("strain feedback selected")
     sent.clear()
     kv = page.locator("#gain-form input[name='kv']")
     kv.fill("1.4")
@@ -529,15 +530,13 @@ def test_layout_at_lecture_room_sizes(browser: Browser, server: Server, screensh
             for e in buttons:
                 if e["cut"] or not _inside(e, wrap) or e["w"] < 30:
                     problems.append(f"{w}×{h}: runs button {e['text']!r} not whole: {e}")
-            line_px = float(page.evaluate(
-                "parseFloat(getComputedStyle(document.querySelector('#runs-body td.metrics'))"
-                ".lineHeight) || 1.2 * parseFloat(getComputedStyle("
-                "document.querySelector('#runs-body td.metrics')).fontSize)"
-            ))  # fmt: skip
-            for e in page.evaluate(ELEMENT_BOXES, ["#runs-body td.metrics"]):
-                # three lines of text plus the cell's padding (0.3 rem above and below)
-                if e["h"] > 3 * line_px + 12:
-                    problems.append(f"{w}×{h}: metrics on {e['h'] / line_px:.1f} lines")
+            # The lines each run's metrics take (an inline span: one client rect per line).
+            lines = page.evaluate(
+                "[...document.querySelectorAll('#runs-body td.metrics span')]"
+                ".map((s) => s.getClientRects().length)"
+            )
+            if max(lines) > 3:
+                problems.append(f"{w}×{h}: metrics on {max(lines)} lines")
         assert not problems, "\n".join(problems)
         assert c.errors == []
     finally:
@@ -557,9 +556,11 @@ def start_run(operator: Console, api: httpx.Client, attempts: int = 5) -> int:
     auth = {"Authorization": f"Bearer {token}"}
     faults = []
     for _ in range(attempts):
-        if server_mode(api) != "IDLE":
-            page.click("#reset")
-            wait_server(api, lambda a: server_mode(a) == "IDLE", 10, "reset to IDLE")
+        mode = server_mode(api)
+        if mode != "IDLE":
+            # Through the API: the page may not have seen the mode yet (its buttons follow it).
+            api.post("/api/stop" if mode == "RUNNING" else "/api/reset", headers=auth)
+            wait_server(api, lambda a: server_mode(a) == "IDLE", 10, "back to IDLE")
         state = api.get("/api/state").json()
         if abs(state["sample"]["hub_angle"]) > 3.0:
             # After a FAULT the hub coasts on and may end beyond the ±2π limit, which no
@@ -604,7 +605,7 @@ def test_space_bar_estop_stops_the_run_within_one_second(
     page.focus("#pause")
     assert page.evaluate("document.activeElement.id") == "pause"
     start = time.monotonic()
-    with page.expect_response(lambda r: r.url.endswith("/api/estop")):
+    with page.expect_request(lambda r: r.url.endswith("/api/estop")):
         page.keyboard.press("Space")
     elapsed = wait_server(api, lambda a: server_mode(a) == "ESTOP", 1.0, "ESTOP after space")
     assert time.monotonic() - start < 1.0, elapsed

@@ -7,13 +7,18 @@
 import { ApiError } from "./api.js";
 import { $, el, toast } from "./dom.js";
 
-const HEARTBEAT_MS = 5000;
+const REFRESH_MS = 3000; // who holds the lease, for every tab
+// The heartbeat comes three times per lease lifetime (ttl_s from the server), so one late
+// timer on a busy computer does not lose the lease.
+const beatMs = (ttlS) => Math.max(1000, (1000 * ttlS) / 3);
 
 export class LeasePanel {
   constructor(ctx) {
     this.ctx = ctx;
     this.heartbeatTimer = null;
+    this.ttlS = 10;
     this.initialised = false;
+    setInterval(() => this.refresh(), REFRESH_MS);
     $("#lease-name").value = ctx.api.name;
     $("#lease-claim").addEventListener("click", () => this.claim());
     $("#lease-name").addEventListener("keydown", (e) => e.key === "Enter" && this.claim());
@@ -38,6 +43,7 @@ export class LeasePanel {
     } catch {
       return;
     }
+    this.ttlS = info.ttl_s;
     const holder = info.held ? info.holder : null;
     if (api.token && holder === null) api.setLease(null);
     const mine = Boolean(api.token) && holder !== null && (state.lease.mine || holder === api.name);
@@ -62,7 +68,7 @@ export class LeasePanel {
     $("#lease-name").hidden = mine;
     $("#lease-release").hidden = !mine;
     $("#readonly-note").hidden = mine;
-    if (mine && !this.heartbeatTimer) this.heartbeatTimer = setInterval(() => this.heartbeat(), HEARTBEAT_MS);
+    if (mine && !this.heartbeatTimer) this.heartbeatTimer = setInterval(() => this.heartbeat(), beatMs(this.ttlS));
     if (!mine && this.heartbeatTimer) {
       clearInterval(this.heartbeatTimer);
       this.heartbeatTimer = null;
@@ -81,6 +87,7 @@ export class LeasePanel {
     try {
       const res = await api.post("/api/lease", { name }, { auth: Boolean(api.token) });
       api.setLease(res.token, name);
+      this.ttlS = res.ttl_s;
       this.show(res.holder, true);
       toast(`You now operate the rig, ${name}`, "ok");
       bus.emit("lease-claimed");

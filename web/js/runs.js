@@ -152,7 +152,7 @@ export class RunsPanel {
       // Skipped cycles and lost samples are shown in the warning colour: the record has gaps.
       el("td", { className: `num${r.cycles_skipped > 0 ? " warn" : ""}`, dataset: { counter: "cycles" } }, pair(r.cycles_executed, r.cycles_skipped)),
       el("td", { className: `num${r.samples_lost > 0 ? " warn" : ""}`, dataset: { counter: "rows" } }, pair(r.rows_recorded, r.samples_lost)),
-      el("td", { className: "metrics" }, metricsSummary(r)),
+      el("td", { className: "metrics" }, el("span", {}, metricsSummary(r))),
     );
     const plot = el("button", { className: "small", textContent: "Plot", type: "button" });
     plot.addEventListener("click", () => this.show(r.id));

@@ -1,11 +1,8 @@
 // The sample schema: every column of a streamed/recorded row with its unit, kind and
 // description (GET /api/schema = controlcore.signals.SampleSchema.to_json():
-// {columns: [{name, unit, kind, description}], width, n_gauges, n_modal, modes, strains}).
+// {columns: [{name, unit, kind, description}], width, n_gauges, n_modal, modes, strains,
+// mode_names}).
 // Charts, readouts and the run plot take their columns from here, not from a list in JS.
-
-// The supervisor's mode codes (controlcore.safety.Mode), until the schema carries them
-// as `mode_names`.
-const MODE_NAMES = ["IDLE", "RUNNING", "FAULT", "ESTOP"];
 
 // How a unit is shown: strains as µε, lengths as mm (the sizes on this rig).
 const DISPLAY = {
@@ -20,7 +17,7 @@ export class SampleSchema {
     this.byName = new Map(json.columns.map((c) => [c.name, c]));
     this.strains = json.strains;
     this.modes = json.modes;
-    this.modeNames = json.mode_names || MODE_NAMES;
+    this.modeNames = json.mode_names; // index = the `mode` column's code
   }
 
   has(name) {
