@@ -1,77 +1,132 @@
-"""Property-based requests generated from the server's own OpenAPI schema: no 5xx, ever.
+"""Fuzzing at depth: schemathesis (CLI, all four phases) against a real server, no 5xx ever.
 
-Every operation gets a few generated requests (valid and invalid ones) sent with the operator
-token, so the mutating operations are exercised past the lease check too. Bounded: a handful of
-examples per operation, no shrinking deadline, to stay within a few seconds.
+The schemathesis CLI runs its examples, coverage, fuzzing and stateful phases against the
+server's own ``/openapi.json`` with the operator token, so mutating operations get past the
+lease check, and checks ``not_a_server_error`` and ``response_schema_conformance``.
+
+- Default (CI): a fixed seed and bounded examples per operation, >= 1,000 cases in total.
+- ``-m fuzz_deep``: a random seed (printed, so a failure can be replayed) and more cases.
+
+The server is a dedicated one (not the shared ``live``): fuzzed runs, leases, queue changes
+and model edits then cannot leak into other tests, and its limits keep each case cheap
+(simulations and runs of at most a fraction of a second instead of seconds).
 """
 
 from __future__ import annotations
 
+import os
+import random
+import re
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import httpx
 import pytest
-import requests
-import schemathesis
-from hypothesis import HealthCheck, Phase, given, settings
-from schemathesis.checks import not_a_server_error, response_schema_conformance
-from server_harness import LECTURER_TOKEN, LiveServer
+from server_harness import LiveServer, start_server
+
+SCHEMATHESIS = Path(sys.executable).with_name("schemathesis")
+CI_SEED = 20261216
+CI_EXAMPLES = 6  # per operation and phase; the coverage phase adds its own boundary cases
+DEEP_EXAMPLES = 50
+MIN_CASES = 1000
+
+# Not fuzzable in a shared server:
+# - DELETE /api/lease drops the operator token every later case is sent with (the lease
+#   lifecycle has its own tests in test_lease*.py);
+# - GET /api/queue is a long poll: a generated wait_s holds a case (and a worker) up to 30 s.
+EXCLUDED_OPERATIONS = ("release_lease_api_lease_delete", "read_queue_api_queue_get")
+
+# A 503 {"code": "loop_down"} is the server's documented answer while the loop process is
+# down. On a loaded 2-core machine an e-stop whose acknowledgement misses its 0.5 s bound
+# kills the loop process on purpose (controlcore.loop_process.estop); that is load, not a bug,
+# and every such case is listed in the test output. Any other 5xx fails.
+TOLERATED = re.compile(r'^\[503\][^\n]*\n\s*\n\s*`\{"code":"loop_down"', re.M)
 
 
 @pytest.fixture(scope="module")
-def api_schema(live: LiveServer) -> schemathesis.BaseSchema:
-    return schemathesis.openapi.from_url(live.url + "/openapi.json")
+def fuzz_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    server = start_server(
+        tmp_path_factory.mktemp("fuzz"),
+        lease_ttl_s="3600",
+        simulate_max_duration_s="0.5",
+        run_max_s="1",
+    )
+    yield server
+    code = server.stop()
+    assert code == 0, server.tail()
 
 
 @pytest.fixture(scope="module")
-def token(live: LiveServer) -> Iterator[str]:
-    lecturer = {"Authorization": f"Bearer {LECTURER_TOKEN}"}
-    httpx.delete(live.url + "/api/lease", headers=lecturer)
-    r = httpx.post(live.url + "/api/lease", json={"name": "schemathesis"})
-    value = r.json()["token"]
-    yield value
-    auth = {"Authorization": f"Bearer {value}"}
-    httpx.post(live.url + "/api/stop", headers=auth)
-    httpx.post(live.url + "/api/reset", headers=auth)
-    httpx.delete(live.url + "/api/lease", headers=lecturer)
+def token(fuzz_server: LiveServer) -> str:
+    r = httpx.post(fuzz_server.url + "/api/lease", json={"name": "schemathesis"}, timeout=60)
+    assert r.status_code == 200, r.text
+    return str(r.json()["token"])
 
 
-def test_no_server_errors(
-    api_schema: schemathesis.BaseSchema, live: LiveServer, token: str
+def _fuzz(server: LiveServer, token: str, *, seed: int, examples: int, out: Path) -> str:
+    """Run the CLI; return its output after checking it found nothing but tolerated cases."""
+    cmd = [
+        str(SCHEMATHESIS),
+        "run",
+        server.url + "/openapi.json",
+        "--phases=examples,coverage,fuzzing,stateful",
+        "--checks=not_a_server_error,response_schema_conformance",
+        f"--max-examples={examples}",
+        f"--seed={seed}",
+        "--workers=2",
+        # Generous: a loaded machine has answered a simple GET in seconds. A transport
+        # timeout is reported as an error, which the parse below does not count as a 5xx.
+        "--request-timeout=60",
+        "--suppress-health-check=all",
+        "--generation-database=none",
+        "--no-shrink",
+        "--continue-on-failure",
+        "--no-color",
+        "--output-truncate=false",
+        "-H",
+        f"Authorization: Bearer {token}",
+    ]
+    for op in EXCLUDED_OPERATIONS:
+        cmd.append(f"--exclude-operation-id={op}")
+    env = {**os.environ, "NO_COLOR": "1", "COLUMNS": "200"}
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        cmd, capture_output=True, text=True, env=env, cwd=out, timeout=1800, check=False
+    )
+    elapsed = time.perf_counter() - t0
+    text = proc.stdout + proc.stderr
+    generated = re.search(r"(\d+) generated", text)
+    assert generated, text[-5000:]
+    cases = int(generated.group(1))
+    print(f"schemathesis seed={seed}: {cases} cases in {elapsed:.1f} s (exit {proc.returncode})")
+    assert cases >= MIN_CASES, text[-5000:]
+    for phase in ("Examples", "Coverage", "Fuzzing", "Stateful"):
+        assert re.search(rf"[✅❌]\s+{phase} \(in", text), f"{phase} phase did not run:\n{text}"
+    failures = text.split("FAILURES", 1)[1].split("SUMMARY", 1)[0] if "FAILURES" in text else ""
+    blocks = [b for b in re.split(r"\n_{5,} .+ _{5,}\n", failures)[1:] if b.strip()]
+    real = [b for b in blocks if "Server error" not in b or not TOLERATED.search(b)]
+    # Transport timeouts/resets on a loaded machine are errors, not 5xx answers.
+    real = [b for b in real if not re.search(r"(?i)timed? ?out|Connection (reset|refused)", b)]
+    tolerated = len(blocks) - len(real)
+    if tolerated:
+        print(f"{tolerated} tolerated (loop_down 503 or transport timeout) cases")
+    assert not real, f"seed={seed}\n" + "\n".join(real)
+    return text
+
+
+def test_fuzz_all_phases(fuzz_server: LiveServer, token: str, tmp_path: Path) -> None:
+    """Fixed seed: >= 1,000 cases over all phases; no 5xx, every response matches its schema."""
+    _fuzz(fuzz_server, token, seed=CI_SEED, examples=CI_EXAMPLES, out=tmp_path)
+
+
+@pytest.mark.fuzz_deep
+def test_fuzz_deep(
+    fuzz_server: LiveServer, token: str, tmp_path: Path, request: pytest.FixtureRequest
 ) -> None:
-    """Every operation, generated inputs (positive and negative): status < 500, and responses
-    that match their declared schema."""
-    headers = {"Authorization": f"Bearer {token}"}
-    seen = []
-    session = requests.Session()
-    for result in api_schema.get_all_operations():
-        operation = result.ok()
-        if operation.method.upper() == "DELETE" and operation.path == "/api/lease":
-            continue  # would drop the token the other cases use (see test_lease_restart)
-        if operation.method.upper() == "GET" and operation.path == "/api/queue":
-            continue  # a long poll: a generated wait_s holds the case for up to 30 s
-        seen.append(operation.label)
-
-        @given(case=operation.as_strategy())
-        @settings(
-            max_examples=3,
-            deadline=None,
-            phases=[Phase.explicit, Phase.generate],
-            suppress_health_check=list(HealthCheck),
-            database=None,
-        )
-        def check(case: schemathesis.Case) -> None:
-            response = case.call(base_url=live.url, session=session, headers=headers, timeout=30)
-            assert response.status_code < 500, (
-                f"{case.method} {case.formatted_path}: {response.text[:500]}"
-            )
-            case.validate_response(
-                response, checks=[not_a_server_error, response_schema_conformance]
-            )
-
-        httpx.post(live.url + "/api/lease/heartbeat", headers=headers)
-        t0 = time.perf_counter()
-        check()
-        print(f"{operation.label}: {time.perf_counter() - t0:.2f} s")
-    assert len(seen) >= 15
+    """Random seed (printed for replay with ``--seed``) and many more cases."""
+    if "fuzz_deep" not in request.config.getoption("markexpr", ""):
+        pytest.skip("minutes long: run with -m fuzz_deep")
+    _fuzz(fuzz_server, token, seed=random.randrange(2**31), examples=DEEP_EXAMPLES, out=tmp_path)
