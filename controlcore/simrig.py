@@ -264,8 +264,11 @@ class SimRigConfig(BaseModel):
                 actuator[key] = value
             elif key in _MOTOR_FIELDS:
                 motor = {**(motor or dataclasses.asdict(MotorOptions())), key: value}
-            elif key == "motor":
-                motor = None if value is False else value
+            elif key == "motor":  # False: off; True: on (kept, or the default motor)
+                if value is True:
+                    motor = motor or dataclasses.asdict(MotorOptions())
+                else:
+                    motor = None if value is False else value
             elif key == "gauge_filter_hz" and value == 0:
                 data[key] = None
             elif key in type(self).model_fields and key not in ("params", "actuator"):

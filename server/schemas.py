@@ -324,9 +324,44 @@ class ModelUpdate(_In):
     gauge_noise_v: float | None = Field(
         None, ge=0.0, le=1.0, description="[V] rms noise on each strain channel"
     )
+    gauge_offset_v: float | None = Field(
+        None, ge=-1.0, le=1.0, description="[V] constant offset on each strain channel"
+    )
+    gauge_filter_hz: float | None = Field(
+        None, ge=0.0, le=20_000.0, description="[Hz] first-order anti-alias filter (0: none)"
+    )
+    encoder_counts_per_rev: int | None = Field(
+        None, ge=4, le=1 << 24, strict=True, description="[counts/rev] after quadrature"
+    )
+    adc_bits: int | None = Field(
+        None, ge=1, le=32, strict=True, description="[-] strain ADC resolution"
+    )
+    adc_range: float | None = Field(
+        None, gt=0.0, le=100.0, description="[V] symmetric range of the strain ADC"
+    )
+    motor: bool | None = Field(
+        None, description="false: no motor model (ideal torque amplifier); true: the default one"
+    )
+    torque_constant_nm_per_a: float | None = Field(
+        None, gt=0.0, le=100.0, description="[N m/A] motor torque constant (switches it on)"
+    )
+    current_bandwidth_hz: float | None = Field(
+        None, gt=0.0, le=100_000.0, description="[Hz] closed current loop (switches it on)"
+    )
+    voltage_limit_v: float | None = Field(
+        None, gt=0.0, le=1000.0, description="[V] amplifier supply (switches the motor on)"
+    )
+    resistance_ohm: float | None = Field(
+        None, gt=0.0, le=1000.0, description="[ohm] winding resistance (switches it on)"
+    )
 
     model_config = ConfigDict(
-        json_schema_extra={"examples": [{"n_modes": 4, "payload_mass": 0.1, "backlash_rad": 0.005}]}
+        json_schema_extra={
+            "examples": [
+                {"n_modes": 4, "payload_mass": 0.1, "backlash_rad": 0.005},
+                {"delay_s": 0.0012, "gauge_noise_v": 0.005, "encoder_counts_per_rev": 4096},
+            ]
+        }
     )
 
 
