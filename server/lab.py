@@ -249,6 +249,9 @@ class Lab:
                 "clock": {
                     "sample_t": sample["t"] if sample else None,
                     "monotonic_s": time.monotonic(),
+                    # loop seconds per wall second: < 1 when a loaded machine slows the
+                    # lockstep sim rig (it never jumps ahead with a stale torque)
+                    "realtime_factor": status.get("realtime_factor"),
                 },
             }
         )

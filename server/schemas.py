@@ -269,7 +269,8 @@ class StateOut(_Out):
     lease: dict[str, Any] | None = None
     stream: dict[str, int]
     clock: dict[str, float | None] = Field(
-        description="sample_t [s] of the latest sample and the server's monotonic clock [s] "
+        description="realtime_factor [-] (loop seconds per wall second over the last cycles), "
+        "sample_t [s] of the latest sample and the server's monotonic clock [s] "
         "read together (lets a client on the same host relate sample times to its clock)"
     )
 

@@ -80,3 +80,11 @@ def test_bad_chain_values_are_refused_naming_the_field(operator: httpx.Client):
         )
         assert r.status_code == 422, (body, r.text)
         assert field in (r.json().get("field") or ""), (body, r.json())
+
+
+def test_state_reports_the_real_time_factor(http: httpx.Client) -> None:
+    """The lockstep sim rig advances one period per cycle: simulated seconds per wall second
+    can only be below 1 (a slow machine) and never above it by more than timing jitter."""
+    clock = http.get("/api/state").json()["clock"]
+    rtf = clock["realtime_factor"]
+    assert rtf is not None and 0.0 < rtf <= 1.05, clock
