@@ -572,14 +572,15 @@ def start_run(operator: Console, api: httpx.Client, attempts: int = 5) -> int:
             wait_server(api, loop_time_past(ready), 20, "loop running after the rebuild")
         page.click("#run")
         wait_server(api, lambda a: server_mode(a) != "IDLE", 30, "run started")
-        # The recorder opens the run's files a moment after the loop started it.
+        # Run homes the arm first (RUNNING "homing", then IDLE "homed" for a moment, no
+        # recording yet), then starts the run, whose files the recorder opened beforehand.
         wait_server(
             api,
             lambda a: (
-                (st := a.get("/api/state").json())["mode"] != "RUNNING"
-                or st["run"].get("recorded_run_id") is not None
+                (st := a.get("/api/state").json())["mode"] in ("FAULT", "ESTOP")
+                or (st["mode"] == "RUNNING" and st["run"].get("recorded_run_id") is not None)
             ),
-            10,
+            30,
             "run recorded",
         )
         state = api.get("/api/state").json()
