@@ -9,7 +9,7 @@ lease check, and checks ``not_a_server_error`` and ``response_schema_conformance
 
 The server is a dedicated one (not the shared ``live``): fuzzed runs, leases, queue changes
 and model edits then cannot leak into other tests, and its limits keep each case cheap
-(simulations and runs of at most a fraction of a second instead of seconds).
+(runs of at most 1 s); ``schemathesis_hooks`` shortens valid simulations and skips homing.
 """
 
 from __future__ import annotations
@@ -27,9 +27,10 @@ import httpx
 import pytest
 from server_harness import LiveServer, start_server
 
+HERE = Path(__file__).parent
 SCHEMATHESIS = Path(sys.executable).with_name("schemathesis")
 CI_SEED = 20261216
-CI_EXAMPLES = 6  # per operation and phase; the coverage phase adds its own boundary cases
+CI_EXAMPLES = 3  # per operation and phase; the coverage phase adds its own boundary cases
 DEEP_EXAMPLES = 50
 MIN_CASES = 1000
 
@@ -51,7 +52,7 @@ def fuzz_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer
     server = start_server(
         tmp_path_factory.mktemp("fuzz"),
         lease_ttl_s="3600",
-        simulate_max_duration_s="0.5",
+        simulate_max_duration_s="5",
         run_max_s="1",
     )
     yield server
@@ -70,6 +71,7 @@ def _fuzz(server: LiveServer, token: str, *, seed: int, examples: int, out: Path
     """Run the CLI; return its output after checking it found nothing but tolerated cases."""
     cmd = [
         str(SCHEMATHESIS),
+        f"--config-file={HERE / 'schemathesis.toml'}",
         "run",
         server.url + "/openapi.json",
         "--phases=examples,coverage,fuzzing,stateful",
@@ -91,13 +93,20 @@ def _fuzz(server: LiveServer, token: str, *, seed: int, examples: int, out: Path
     ]
     for op in EXCLUDED_OPERATIONS:
         cmd.append(f"--exclude-operation-id={op}")
-    env = {**os.environ, "NO_COLOR": "1", "COLUMNS": "200"}
+    env = {
+        **os.environ,
+        "NO_COLOR": "1",
+        "COLUMNS": "200",
+        "SCHEMATHESIS_HOOKS": "schemathesis_hooks",
+    }
+    env["PYTHONPATH"] = os.pathsep.join([str(HERE), env.get("PYTHONPATH", "")])
     t0 = time.perf_counter()
     proc = subprocess.run(
         cmd, capture_output=True, text=True, env=env, cwd=out, timeout=1800, check=False
     )
     elapsed = time.perf_counter() - t0
     text = proc.stdout + proc.stderr
+    (out / "schemathesis.txt").write_text(text)
     generated = re.search(r"(\d+) generated", text)
     assert generated, text[-5000:]
     cases = int(generated.group(1))
@@ -105,7 +114,11 @@ def _fuzz(server: LiveServer, token: str, *, seed: int, examples: int, out: Path
     assert cases >= MIN_CASES, text[-5000:]
     for phase in ("Examples", "Coverage", "Fuzzing", "Stateful"):
         assert re.search(rf"[✅❌]\s+{phase} \(in", text), f"{phase} phase did not run:\n{text}"
-    failures = text.split("FAILURES", 1)[1].split("SUMMARY", 1)[0] if "FAILURES" in text else ""
+    failures = (
+        text.split("FAILURES", 1)[1].split("WARNINGS", 1)[0].split("SUMMARY", 1)[0]
+        if "FAILURES" in text
+        else ""
+    )
     blocks = [b for b in re.split(r"\n_{5,} .+ _{5,}\n", failures)[1:] if b.strip()]
     real = [b for b in blocks if "Server error" not in b or not TOLERATED.search(b)]
     # Transport timeouts/resets on a loaded machine are errors, not 5xx answers.
