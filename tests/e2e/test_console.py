@@ -21,6 +21,8 @@ import numpy as np
 import pytest
 from browser_harness import E2E_CHART_FPS, Server, save_readme_shot
 
+from tests.server.server_harness import LECTURER_TOKEN
+
 pytest.importorskip("playwright.sync_api")
 from playwright.sync_api import Browser, Page, expect  # noqa: E402
 
@@ -912,3 +914,36 @@ def test_runs_panel_says_how_each_run_ended(module_page: Page) -> None:
     # The changes with their times from the run's start (wall_time − started_at).
     assert "changes: kp=3.4 at 1.25 s; → joint pd (kp=1.5, kd=0.6) at 2.50 s" in cap
     assert "step 0.3 rad" in cap and "FAULT (tip deflection limit)" in cap
+
+
+def test_the_controller_panel_shows_the_loops_margins(
+    browser: Browser, server: Server, api: httpx.Client
+) -> None:
+    """Issue 12 item 4: the margins beside the gains, red when the loop would not hold the
+    rig's own delay. The paper's strain-feedback gains fed the plain filtered rate go unstable
+    from about 0.35 ms of delay (the physics notes' §9), so on the 1 ms default rig they must
+    show red; the default (observer-fed) gains must not."""
+    lecturer = {"Authorization": f"Bearer {LECTURER_TOKEN}"}  # may operate at any time
+    tab = Console(browser, server.url, view_3d=False)
+    try:
+        box = tab.page.locator("#controller-margins")
+        for gains, bad in (
+            ({}, False),
+            ({"kp": 3.0, "kv": 1.2, "g": 1.0, "estimate": "filtered"}, True),
+        ):
+            r = api.put(
+                "/api/controller",
+                json={"name": "strain_feedback", "gains": gains},
+                headers=lecturer,
+            )
+            assert r.status_code == 200, r.text
+            m = api.get("/api/controller").json()["margins"]
+            assert m["delay_s"] == pytest.approx(1e-3)  # the default rig's delay
+            assert m["stable"] is (not bad), m
+            expect(box).to_contain_text("unstable" if bad else "stable", timeout=20_000)
+            expect(box).to_contain_text(f"{1000 * (m['delay_margin_s'] or 0):.2f} ms")
+            expect(box).to_have_attribute("data-holds", "false" if bad else "true")
+            assert ("margin-bad" in (box.get_attribute("class") or "")) is bad
+    finally:
+        api.put("/api/controller", json={"name": "joint_pd", "gains": {}}, headers=lecturer)
+        tab.close()

@@ -4,6 +4,8 @@
 // GET/PUT /api/controller and PATCH /api/controller/gains answer {name, gains}.
 // Each gain edit is sent once (SchemaForm commits a value once), and only to the controller
 // whose form it was typed in: an edit left over from before a switch is dropped.
+// Beside the gains: the sampled loop's stability margins on this rig (GET /api/controller's
+// `margins`, from controlcore.margins), in red when the loop would not hold the rig's delay.
 
 import { $, el, human, setStatus, toast } from "./dom.js";
 import { plainText, SchemaForm, schemaFields } from "./forms.js";
@@ -32,6 +34,38 @@ export class ControllerPanel {
     this.form = null;
     this.show(current);
     state.controller = current;
+    this.showMargins(current.margins);
+  }
+
+  /** Ask the server for the live controller's margins again (after any change). */
+  async refreshMargins() {
+    const seq = (this.marginSeq = (this.marginSeq || 0) + 1);
+    try {
+      const current = await this.ctx.api.get("/api/controller", { auth: false });
+      if (seq === this.marginSeq) this.showMargins(current.margins);
+    } catch {
+      /* the margins inform; a failed read leaves the last ones shown */
+    }
+  }
+
+  showMargins(m) {
+    const box = $("#controller-margins");
+    if (!m || m.error || m.stable === undefined) {
+      box.textContent = m && m.error ? `margins: ${m.error}` : "";
+      box.classList.remove("margin-bad");
+      return;
+    }
+    const ms = (s) => (s === null || s === undefined ? "∞" : `${(1000 * s).toFixed(2)} ms`);
+    const holds = m.stable && (m.delay_margin_s === null || m.delay_margin_s >= m.delay_s);
+    const mode = m.first_flexible_mode;
+    box.textContent =
+      `Sampled loop on this rig (${ms(m.delay_s)} delay): ` +
+      (m.stable ? "stable" : `unstable (|λ| ${m.spectral_radius.toFixed(5)})`) +
+      ` · tolerates up to ${ms(m.delay_margin_s)}` +
+      (m.gain_margin ? ` · gain margin ${m.gain_margin.toFixed(2)}` : "") +
+      (mode ? ` · first flexible mode ${mode.frequency_hz.toFixed(2)} Hz, ζ ${mode.zeta.toFixed(3)}` : "");
+    box.classList.toggle("margin-bad", !holds);
+    box.dataset.holds = String(holds);
   }
 
   /** A controller another tab (or a script) set: shown when it differs from ours. */
@@ -41,6 +75,7 @@ export class ControllerPanel {
     if (cur && ctrl.name === cur.name && JSON.stringify(ctrl.gains) === JSON.stringify(cur.gains)) return;
     this.ctx.state.controller = ctrl;
     this.show(ctrl);
+    this.refreshMargins();
   }
 
   show({ name, gains }) {
@@ -75,6 +110,7 @@ export class ControllerPanel {
       state.controller = res;
       setStatus("#gain-status", `${name} = ${value} applied${state.mode === "RUNNING" ? " live" : ""}`);
       form.setError(name, "");
+      this.refreshMargins();
     } catch (err) {
       form.uncommit(name);
       const message = explain(err);
@@ -94,6 +130,7 @@ export class ControllerPanel {
         this.form = null;
         this.show(res);
         setStatus("#gain-status", `${human(name)} selected`);
+        this.refreshMargins();
       } catch (err) {
         toast(explain(err));
         if (state.controller) this.show(state.controller);
