@@ -101,10 +101,15 @@ def _angle(name: str, value: float) -> float:
     return v
 
 
+#: Smallest duration, rate or frequency a reference accepts: far below a loop period, and far
+#: above the denormals whose squares underflow to 0 (a "positive" 5e-324 s divided by zero).
+_MIN_POSITIVE = 1e-6
+
+
 def _positive(name: str, value: float, upper: float = _MAX_DURATION_S) -> float:
     v = _finite(name, value)
-    if not 0 < v <= upper:
-        raise ValueError(f"{name} must be in (0, {upper:g}], got {v}")
+    if not _MIN_POSITIVE <= v <= upper:
+        raise ValueError(f"{name} must be in [{_MIN_POSITIVE:g}, {upper:g}], got {v}")
     return v
 
 
@@ -522,8 +527,8 @@ _Amplitude = Annotated[
 ]
 _Offset = Annotated[float, Field(ge=-MAX_AMPLITUDE_RAD, le=MAX_AMPLITUDE_RAD, description="[rad]")]
 _Start = Annotated[float, Field(ge=0.0, le=_MAX_DURATION_S, description="start time [s]")]
-_Duration = Annotated[float, Field(gt=0.0, le=_MAX_DURATION_S, description="[s]")]
-_Frequency = Annotated[float, Field(gt=0.0, description="[Hz], below half the loop rate")]
+_Duration = Annotated[float, Field(ge=_MIN_POSITIVE, le=_MAX_DURATION_S, description="[s]")]
+_Frequency = Annotated[float, Field(ge=_MIN_POSITIVE, description="[Hz], below half the loop rate")]
 
 
 class _SpecBase(BaseModel):
@@ -535,7 +540,10 @@ class _SpecBase(BaseModel):
         "none", description="input shaper from the model's first system mode: none, zv, zvd"
     )
     shaper_frequency_hz: float | None = Field(
-        None, gt=0.0, le=500.0, description="shaper design frequency [Hz] (None: from the model)"
+        None,
+        ge=_MIN_POSITIVE,
+        le=500.0,
+        description="shaper design frequency [Hz] (None: from the model)",
     )
     shaper_damping: float | None = Field(
         None, ge=0.0, lt=1.0, description="shaper design damping ratio [-] (None: from the model)"
@@ -607,8 +615,8 @@ class TrapezoidSpec(_SpecBase):
 
     kind: Literal["trapezoid"] = "trapezoid"
     amplitude: _Amplitude
-    max_velocity: float = Field(2.0, gt=0.0, le=1e4, description="[rad/s]")
-    max_acceleration: float = Field(10.0, gt=0.0, le=1e7, description="[rad/s^2]")
+    max_velocity: float = Field(2.0, ge=_MIN_POSITIVE, le=1e4, description="[rad/s]")
+    max_acceleration: float = Field(10.0, ge=_MIN_POSITIVE, le=1e7, description="[rad/s^2]")
 
     def _make(self, common: dict[str, float], loop_rate_hz: float) -> Reference:
         return Trapezoid(self.amplitude, self.max_velocity, self.max_acceleration, **common)

@@ -384,7 +384,9 @@ class SimRig(HardwareBackend):
         if self.motor is not None:
             wc = 2.0 * math.pi * self.motor.current_bandwidth_hz
             self._i_decay = math.exp(-wc * dt)
-            self._i_mean = (1.0 - self._i_decay) / (wc * dt)  # mean of the decaying part
+            x = wc * dt
+            # mean of the decaying part over a period (→ 1 as wc·dt → 0, where it underflows)
+            self._i_mean = (1.0 - self._i_decay) / x if x > 1e-12 else 1.0
 
     def _setup_state(self) -> None:
         self.gauges = StrainGauges(

@@ -308,7 +308,7 @@ class ModelUpdate(_In):
     payload_inertia: float | None = Field(
         None, ge=0.0, le=0.05, description="[kg m^2] payload about its centre"
     )
-    hub_inertia: float | None = Field(None, gt=0.0, le=0.1, description="[kg m^2]")
+    hub_inertia: float | None = Field(None, ge=1e-6, le=0.1, description="[kg m^2]")
     hub_friction: float | None = Field(
         None, ge=0.0, le=1.0, description="[N m s/rad] viscous hub friction"
     )
@@ -338,22 +338,22 @@ class ModelUpdate(_In):
         None, ge=1, le=32, strict=True, description="[-] strain ADC resolution"
     )
     adc_range: float | None = Field(
-        None, gt=0.0, le=100.0, description="[V] symmetric range of the strain ADC"
+        None, ge=1e-3, le=100.0, description="[V] symmetric range of the strain ADC"
     )
     motor: bool | None = Field(
         None, description="false: no motor model (ideal torque amplifier); true: the default one"
     )
     torque_constant_nm_per_a: float | None = Field(
-        None, gt=0.0, le=100.0, description="[N m/A] motor torque constant (switches it on)"
+        None, ge=1e-4, le=100.0, description="[N m/A] motor torque constant (switches it on)"
     )
     current_bandwidth_hz: float | None = Field(
-        None, gt=0.0, le=100_000.0, description="[Hz] closed current loop (switches it on)"
+        None, ge=1.0, le=100_000.0, description="[Hz] closed current loop (switches it on)"
     )
     voltage_limit_v: float | None = Field(
-        None, gt=0.0, le=1000.0, description="[V] amplifier supply (switches the motor on)"
+        None, ge=0.1, le=1000.0, description="[V] amplifier supply (switches the motor on)"
     )
     resistance_ohm: float | None = Field(
-        None, gt=0.0, le=1000.0, description="[ohm] winding resistance (switches it on)"
+        None, ge=1e-3, le=1000.0, description="[ohm] winding resistance (switches it on)"
     )
 
     model_config = ConfigDict(
