@@ -22,6 +22,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from controlcore.signals import SampleSchema
+
 from .recorder import META, SAMPLES, RunNotFound
 
 __all__ = [
@@ -77,11 +79,7 @@ def column_units(fields: Sequence[str]) -> dict[str, str]:
 
 
 def _schema_units(fields: Sequence[str]) -> dict[str, str]:
-    """Units from controlcore.signals.SampleSchema (H2's schema) when it is importable."""
-    try:
-        from controlcore.signals import SampleSchema  # type: ignore[attr-defined]
-    except ImportError:
-        return {}
+    """Units from controlcore.signals.SampleSchema for a header without units."""
     n_gauges = sum(1 for f in fields if f.startswith("strain_"))
     n_modal = sum(1 for f in fields if re.fullmatch(r"q_\d+", f))
     try:
