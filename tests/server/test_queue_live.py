@@ -180,7 +180,10 @@ def test_positions_etas_expiry_handover_and_confirm_timeout(url: str) -> None:
         snap = wait_queue(url, lambda s: holder(s) != "Ada")
         assert snap["holder"] is None or holder(snap) == "Ben"
         wait_for(lambda: run_status(url, run_id) != "recording")
-        assert HTTP.get(url + "/api/state").json()["mode"] != "RUNNING"
+        # The run is over; the rig may still be homing for the next student (the loop shows
+        # that move as RUNNING "homing", and the handover gap starts after it).
+        st = HTTP.get(url + "/api/state").json()
+        assert st["mode"] != "RUNNING" or st["reason"] == "homing", st["reason"]
         snap = wait_queue(url, lambda s: holder(s) == "Ben")
     finally:
         beat.stop()
