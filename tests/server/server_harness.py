@@ -17,6 +17,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -160,3 +161,14 @@ class StreamRecorder:
             for seq, row in zip(frame.sample_seqs, frame.samples, strict=True):
                 out[int(seq)] = row
         return out
+
+
+def wait_run_closed(client: Any, run_id: int, timeout: float = 15.0) -> dict:
+    """A run's metadata once the recorder closed it (polled: the server decides when)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        meta = client.get(f"/api/runs/{run_id}").json()
+        if meta["status"] not in ("recording", "finishing"):
+            return meta
+        time.sleep(0.05)  # polling interval, bounded by the deadline
+    raise AssertionError(f"run {run_id} not closed: {meta}")

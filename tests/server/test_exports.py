@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import io
 import json
-import time
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,7 +21,7 @@ from recorded_runs import (
     simulated_rows,
     write_runs,
 )
-from server_harness import LiveServer
+from server_harness import LiveServer, wait_run_closed
 
 from server.envelopes import ensure_sidecar, envelope
 from server.exports import EVENTS_TOPIC, SAMPLES_TOPIC, iter_csv, iter_mcap, write_export
@@ -275,17 +274,6 @@ def test_envelope_zoom_is_full_resolution(app_client: httpx.Client, data_dir: Pa
     np.testing.assert_allclose(env["t"], t[inside], rtol=0, atol=1e-12)
 
 
-def _finished(client: httpx.Client, run_id: int, timeout: float = 60.0) -> dict:
-    """The run's metadata once the recorder closed it (polled: the server decides when)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        meta = client.get(f"/api/runs/{run_id}").json()
-        if meta["status"] not in ("recording", "finishing"):
-            return meta
-        time.sleep(0.05)
-    raise AssertionError(f"run {run_id} not closed: {meta}")
-
-
 def test_real_server_run_exports_compare_and_plot(live: LiveServer, operator: httpx.Client) -> None:
     """Two real runs through the whole server (loop process, recorder, the app's routers):
     the MCAP holds the CSV's rows and the live gain change; compare, plot and envelope answer."""
@@ -303,8 +291,8 @@ def test_real_server_run_exports_compare_and_plot(live: LiveServer, operator: ht
         if kp == 1.5:  # a live gain change during the first run
             r = operator.patch("/api/controller/gains", json={"gains": {"kp": 2.0}})
             assert r.status_code == 200, r.text
-        meta = _finished(operator, ids[-1])
-    first = _finished(operator, ids[0])
+        meta = wait_run_closed(operator, ids[-1], timeout=60.0)
+    first = wait_run_closed(operator, ids[0], timeout=60.0)
     assert any(e["kind"] == "gains" for e in first["events"]), first["events"]
     csv = operator.get(f"/api/runs/{ids[0]}/data.csv")
     assert csv.status_code == 200

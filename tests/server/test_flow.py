@@ -9,7 +9,7 @@ import time
 
 import httpx
 import numpy as np
-from server_harness import LiveServer, StreamRecorder
+from server_harness import LiveServer, StreamRecorder, wait_run_closed
 from websockets.sync.client import connect
 
 from server.client import LabClient
@@ -28,7 +28,7 @@ def test_full_flow_csv_equals_stream(live: LiveServer, operator: httpx.Client) -
         started = r.json()
         run_id = started["run_id"]
         assert started["mode"] == "RUNNING"
-        meta = _wait_complete(operator, run_id)
+        meta = wait_run_closed(operator, run_id)
         stream.wait_for_seq(meta["end_seq"])
     # A run cut short by the supervisor (this shared 2-core machine can starve the loop) must
     # say so; the recording must hold it faithfully either way.
@@ -84,7 +84,7 @@ def test_run_stopped_by_operator(live: LiveServer, operator: httpx.Client) -> No
     time.sleep(0.5)  # let the run last a while (not a synchronisation)
     r = operator.post("/api/stop")
     assert r.status_code == 200
-    meta = _wait_complete(operator, run_id)
+    meta = wait_run_closed(operator, run_id)
     # A loaded 2-core machine may stall the loop into FAULT first: the record must say so.
     if r.json()["mode"] != "IDLE":
         assert meta["status"] == "faulted" and meta["faults"], meta
@@ -153,16 +153,6 @@ def test_lab_client_run_step_and_stream(live: LiveServer) -> None:
         frames = list(client.stream(decimate=5, max_frames=3))
         assert [f.decimate for f in frames] == [5, 5, 5]
         assert client.state().mode == "IDLE"
-
-
-def _wait_complete(client: httpx.Client, run_id: int, timeout: float = 15.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        meta = client.get(f"/api/runs/{run_id}").json()
-        if meta["status"] not in ("recording", "finishing"):
-            return meta
-        time.sleep(0.05)
-    raise AssertionError(f"run {run_id} not complete: {meta}")
 
 
 def _parse_csv(text: str) -> tuple[list[str], np.ndarray]:
