@@ -22,8 +22,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from server_harness import LiveServer, start_server
-from test_flow import _wait_complete
+from server_harness import LiveServer, start_server, wait_run_closed
 
 from controlcore.analysis import step_metrics
 
@@ -55,7 +54,7 @@ def op(server: LiveServer) -> Iterator[httpx.Client]:
 def _step_run(client: httpx.Client, server: LiveServer, **body: object) -> dict:
     r = client.post("/api/run", json={"duration_s": 3.0, **body})
     assert r.status_code == 200, r.text
-    meta = _wait_complete(client, r.json()["run_id"], timeout=30.0)
+    meta = wait_run_closed(client, r.json()["run_id"], timeout=30.0)
     assert meta["end_reason"] == "run complete", (meta["end_reason"], server.tail())
     return meta
 
