@@ -219,6 +219,8 @@ class Lab:
             "reason": status["reason"],
             "loop_alive": status["alive"],
             "uptime_s": time.monotonic() - self.started_at,
+            "loop_cpu": status.get("realtime", {}).get("cpu"),
+            "loop_cpu_note": status.get("realtime", {}).get("note", ""),
         }
 
     def state(self) -> dict[str, Any]:

@@ -107,6 +107,13 @@ class HealthOut(_Out):
     reason: str = Field("", description="why the mode was entered")
     loop_alive: bool = True
     uptime_s: float = Field(description="[s] since the server started")
+    loop_cpu: int | None = Field(
+        None,
+        examples=[1],
+        description="the CPU the loop process is pinned to (one lock file per CPU, so two "
+        "servers on one machine never share it), or null when unpinned",
+    )
+    loop_cpu_note: str = Field("", description="why the loop is not pinned, when it is not")
 
 
 # --- controllers ------------------------------------------------------------------------
