@@ -1,8 +1,10 @@
-"""Fixtures for the hardware tests: one emulator process for the session, rigs per test.
+"""Fixtures for the hardware tests: one emulator process per test module, rigs per test.
 
 The serial backend is tested end to end: a real pty (``hw.emulator`` in its own process, so
 its timing does not share the test's GIL), real pyserial, the real protocol. Between tests the
-emulator is reset (switches off, board rebooted, arm at rest).
+emulator is reset (switches off, board rebooted, arm at rest). The emulator spins at 1 kHz
+(about half a core), so it lives only as long as the module that uses it: left running for
+the session it would take that CPU from every real-time test after tests/hw.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from hw.serial_rig import SerialRig
 from hw.sim import SimRig
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def emulator(tmp_path_factory: pytest.TempPathFactory) -> Iterator[EmulatorProcess]:
     link = tmp_path_factory.mktemp("emu") / "flexlink0"
     emu = EmulatorProcess(link, rate_hz=1000)
@@ -28,7 +30,7 @@ def emulator(tmp_path_factory: pytest.TempPathFactory) -> Iterator[EmulatorProce
 
 @pytest.fixture
 def emu(emulator: EmulatorProcess) -> Iterator[EmulatorProcess]:
-    """The session's emulator, reset before and after the test."""
+    """The module's emulator, reset before and after the test."""
     assert emulator.command("reset")["ok"]
     yield emulator
     emulator.command("reset")
