@@ -23,6 +23,7 @@ from fastapi.staticfiles import StaticFiles
 
 from . import viz
 from .api import routers
+from .api.replay import router as replay_router
 from .classroom.classroom import Classroom
 from .config import Settings
 from .errors import BodyLimitMiddleware, install_error_handlers
@@ -110,6 +111,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     _install_offline_docs(app)
     for router in routers:
         app.include_router(router)
+    app.include_router(replay_router)  # replay of recorded runs (server/api/replay.py)
     if settings.viser:
         app.include_router(viz.router)
     web_dir = settings.resolved_web_dir()

@@ -11,6 +11,12 @@ place: ``attach_scene(app, scene, max_relay_clients=...)`` stores them, ``scene_
 the scene back. A browser beyond the cap is accepted and closed at once with 1013 "too many
 clients" (a close with a reason, not a bare HTTP 403); a relay that ends for any reason releases
 its slot, its upstream connection (so viser drops that client's state) and its tasks.
+
+A page that wants its own replay in the 3D view opens the relay as ``/viser?view=<tag>`` (the
+iframe passes ``?websocket=ws://…/viser?view=<tag>`` to viser's client). The relay puts a valid
+tag on its upstream connection as the ``X-Flexlab-View`` header, and the scene reads it there
+when viser reports the client (``BeamScene._view_tag``). The browser's own headers never reach
+viser, so only the relay sets it; the tag is the page's secret (128 random bits, listed nowhere).
 """
 
 from __future__ import annotations
@@ -35,13 +41,14 @@ from controlcore.estimation import GaugeDecoupler
 from controlcore.model import FlexLinkModel
 
 from .process import SceneProcess
-from .scene import BeamScene
+from .scene import VIEW_HEADER, VIEW_TAG_RE, BeamScene
 
 #: What the routes serve: the scene in this process, or in its own.
 SceneView = BeamScene | SceneProcess
 
 __all__ = [
     "DEFAULT_MAX_RELAY_CLIENTS",
+    "VIEW_HEADER",
     "RelayLimit",
     "SceneView",
     "attach_scene",
@@ -235,8 +242,11 @@ async def relay_viser_websocket(websocket: WebSocket) -> None:
     if not limit.acquire():
         await _refuse(websocket, offered, TRY_AGAIN_LATER, "too many clients")
         return
+    tag = websocket.query_params.get("view")
     try:
-        await _relay(websocket, scene.port, offered)
+        await _relay(
+            websocket, scene.port, offered, tag if tag and VIEW_TAG_RE.match(tag) else None
+        )
     finally:
         limit.release()
 
@@ -247,10 +257,13 @@ async def _refuse(websocket: WebSocket, offered: list[str], code: int, reason: s
     await websocket.close(code=code, reason=reason)
 
 
-async def _relay(websocket: WebSocket, port: int, offered: list[str]) -> None:
+async def _relay(
+    websocket: WebSocket, port: int, offered: list[str], tag: str | None = None
+) -> None:
     try:
         upstream = await websockets.asyncio.client.connect(
             f"ws://127.0.0.1:{port}",
+            additional_headers={VIEW_HEADER: tag} if tag else None,
             subprotocols=[websockets.Subprotocol(p) for p in offered] or None,
             max_size=None,
             compression=None,

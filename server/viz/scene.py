@@ -16,11 +16,21 @@ trail and camera presets. A viewer at the default settings sees the shared nodes
 per frame into viser's broadcast buffer; a viewer who changed the exaggeration or the gauge range
 gets client-scoped copies of the beam, gauges and trail that shadow the shared ones for that
 viewer only. Values from a client are clamped and finite-checked (``controls``) before use.
+
+Replay (``server.replay`` drives it): ``show_shared(sample)`` makes every viewer see a recorded
+sample instead of the live rig (the lecturer's show-to-everyone; ``None`` goes back to live),
+and ``show_view(tag, sample)`` does it for one viewer only. A viewer is known by its *view tag*:
+the console's relay (``relay.VIEW_HEADER``) puts the page's tag on the upstream websocket, and
+the scene reads it from viser's connection when the client connects. A viewer showing its own
+sample (a replay, or the live rig while everyone else sees the lecturer's replay) gets
+client-scoped copies of the hub and ghost frames, the beam, gauges and trail, which shadow the
+shared ones for that viewer only (viser draws a client's variant of a node over the shared one).
 """
 
 from __future__ import annotations
 
 import math
+import re
 import threading
 import time
 from collections import deque
@@ -39,7 +49,7 @@ from .controls import EXAGGERATION, STRAIN_RANGE_UE, ControlSpec, ViewerPrefs
 from .geometry import BEAM_HEIGHT, BeamGeometry, BeamPose, TipTrail, quat_z
 from .nodes import add_beam, add_gauges, add_rig, add_trail, ghost_vertices
 
-__all__ = ["BeamScene", "SceneSnapshot"]
+__all__ = ["BeamScene", "SceneSnapshot", "VIEW_HEADER", "VIEW_TAG_RE", "LIVE"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -48,6 +58,12 @@ _STILL_M = 1e-5
 _STILL_RAD = 1e-5
 #: Server-side exaggeration (set by code, not by viewers) is allowed up to this [-].
 _MAX_SHARED_EXAGGERATION = 1000.0
+#: What a view tag looks like (the console makes 32 random hex digits).
+VIEW_TAG_RE = re.compile(r"^[A-Za-z0-9_-]{16,64}$")
+#: The header the relay puts on its upstream websocket to name the page's view tag.
+VIEW_HEADER = "X-Flexlab-View"
+#: ``show_view(tag, LIVE)``: this viewer sees the live rig even while a replay is shown to all.
+LIVE = "live"
 
 
 @dataclass(frozen=True)
@@ -100,6 +116,12 @@ class _ClientView:
     gauges: Any = None
     trail: Any = None
     ghost_hidden: Any = None
+    tag: str | None = None  # the page's view tag (from the relay), if any
+    own: SceneInput | str | None = None  # a replay sample, LIVE, or None: the shared scene
+    hub: Any = None  # client-scoped hub and ghost frames while it shows its own sample
+    ghost: Any = None
+    own_trail: TipTrail = field(default_factory=TipTrail)
+    shown: dict[str, Any] | None = None  # what its own nodes show (t, angles, tip)
 
 
 class BeamScene:
@@ -147,6 +169,9 @@ class BeamScene:
         self._sent_key: tuple[Any, ...] | None = None
         self._force_send = True
         self._frames_sent = 0
+        self._shared: SceneInput | None = None  # a replay every viewer sees, or None: live
+        self._live = SceneInput()  # the newest live sample
+        self._tag_own: dict[str, SceneInput | str] = {}  # own samples by view tag
         self._scene_lock = threading.Lock()  # one thread draws at a time
         self._geo = BeamGeometry(model)
         self._nodes = add_rig(self._server, self._geo, self.camera_preset("oblique"))
@@ -252,6 +277,82 @@ class BeamScene:
             return (1.15 * reach, -1.05 * reach, 0.95 * reach), (0.35 * reach, 0.3 * reach, 0.0)
         raise ValueError(f"unknown camera preset {name!r}; choose 'top' or 'oblique'")
 
+    # --- replay -----------------------------------------------------------------------------
+    def show_shared(self, sample: Mapping[str, float] | SceneInput | None) -> None:
+        """Every viewer (but those showing their own sample) sees ``sample`` (a recorded row,
+        name → value as in ``update``) instead of the live rig; ``None``: live again."""
+        shared = None if sample is None else _as_input(sample)
+        with self._lock:
+            if (shared is None) != (self._shared is None):  # live ↔ replay: a fresh trail
+                self._trail = TipTrail()
+                self._force_send = True
+            self._shared = shared
+            self._pending = shared if shared is not None else self._live
+            for view in self._views.values():
+                if view.own == LIVE:
+                    view.dirty = True
+        self._wake.set()
+
+    @property
+    def shows_shared(self) -> bool:
+        """Whether the shared scene shows a replay now."""
+        return self._shared is not None
+
+    def view_tags(self) -> set[str]:
+        """The view tags of the connected viewers."""
+        with self._lock:
+            return {v.tag for v in self._views.values() if v.tag is not None}
+
+    def show_view(self, tag: str, sample: Mapping[str, float] | SceneInput | str | None) -> bool:
+        """The viewer(s) tagged ``tag`` see ``sample`` (a recorded row), ``LIVE`` (the live rig
+        even during a shared replay) or, with ``None``, the shared scene again. False when no
+        connected viewer has that tag."""
+        own: SceneInput | str | None
+        if sample is None or sample == LIVE:
+            own = sample  # type: ignore[assignment]
+        else:
+            own = _as_input(sample)  # type: ignore[arg-type]
+        found = False
+        with self._lock:
+            for view in self._views.values():
+                if view.tag == tag:
+                    found = True
+                    view.own = own
+                    view.dirty = True
+            if found:
+                if own is None:
+                    self._tag_own.pop(tag, None)
+                else:
+                    self._tag_own[tag] = own
+                if self._pending is None:
+                    self._pending = self._shared if self._shared is not None else self._live
+        if found:
+            self._wake.set()
+        return found
+
+    def view_snapshot(self, tag: str) -> dict[str, Any] | None:
+        """What the viewer tagged ``tag`` sees: ``source`` (``shared``, ``replay``, ``live``),
+        time [s], hub and reference angles [rad] and the tip [m] as drawn for it."""
+        with self._lock:
+            view = next((v for v in self._views.values() if v.tag == tag), None)
+            if view is None:
+                return None
+            own, shown, prefs = view.own, view.shown, view.prefs
+        if own is not None and shown is not None:
+            source = "live" if own == LIVE else "replay"
+            return {"source": source, **shown, "pending": view.dirty}
+        snap = self.snapshot()
+        return {
+            "source": "shared",
+            "shared_replay": self._shared is not None,
+            "t": snap.t,
+            "hub_angle": snap.hub_angle,
+            "reference": snap.reference,
+            "tip": list(snap.tip),
+            "exaggeration": snap.exaggeration if not prefs.draws_own_beam else prefs.exaggeration,
+            "pending": own is not None,
+        }
+
     def close(self) -> None:
         """Stop drawing and stop viser. Safe to call twice."""
         if self._stop.is_set():
@@ -271,7 +372,7 @@ class BeamScene:
     # --- each viewer's own controls -------------------------------------------------------
     def _add_viewer(self, client: viser.ClientHandle) -> None:
         """Per-client GUI (viser calls this in its thread pool for every new connection)."""
-        view = _ClientView(client)
+        view = _ClientView(client, tag=self._view_tag(client.client_id))
         gui = client.gui
 
         def slider(spec: ControlSpec) -> Any:
@@ -322,15 +423,34 @@ class BeamScene:
             if client.client_id in self._gone:  # it left while its GUI was being built
                 self._gone.discard(client.client_id)
                 return
+            if view.tag is not None:
+                view.own = self._tag_own.get(view.tag)
             self._views[client.client_id] = view
+
+    def _view_tag(self, client_id: int) -> str | None:
+        """The view tag the relay put on this client's upstream websocket, if any.
+
+        viser keeps each client's ``websockets`` connection (with its opening request) in its
+        websocket server's ``_live_connections``; there is no public accessor in viser 1.1.1,
+        so a viser without it gives no tag (per-viewer replay is then refused, never wrong).
+        """
+        try:
+            conn = self._server._websock_server._live_connections.get(client_id)
+            tag = conn.request.headers.get(VIEW_HEADER) if conn is not None else None
+        except AttributeError:
+            return None
+        return tag if isinstance(tag, str) and VIEW_TAG_RE.match(tag) else None
 
     def _remove_viewer(self, client: viser.ClientHandle) -> None:
         # Its client-scoped nodes and GUI went with the connection; drop the bookkeeping.
         # viser runs both callbacks in its thread pool: a viewer that leaves at once can be
         # removed before it was added.
         with self._lock:
-            if self._views.pop(client.client_id, None) is None:
+            view = self._views.pop(client.client_id, None)
+            if view is None:
                 self._gone.add(client.client_id)
+            elif view.tag is not None and not any(v.tag == view.tag for v in self._views.values()):
+                self._tag_own.pop(view.tag, None)
 
     def _view_changed(self, view: _ClientView) -> None:
         view.dirty = True
@@ -345,7 +465,7 @@ class BeamScene:
         client.flush()
 
     def _drop_own_nodes(self, view: _ClientView) -> None:
-        for name in ("beam", "gauges", "trail", "ghost_hidden"):
+        for name in ("beam", "gauges", "trail", "ghost_hidden", "hub", "ghost"):
             handle = getattr(view, name)
             if handle is not None:
                 handle.remove()
@@ -354,8 +474,26 @@ class BeamScene:
     def _draw_view(self, view: _ClientView, sample: SceneInput) -> None:
         """Bring one viewer's client-scoped nodes in line with its settings and draw them."""
         prefs, scene = view.prefs, view.client.scene
-        own = prefs.draws_own_beam
+        # Its own sample: a replay, or the live rig while the shared scene shows a replay.
+        mine = view.own
+        if mine == LIVE:
+            mine = self._live if self._shared is not None else None
+        separate = isinstance(mine, SceneInput)
+        if separate:
+            sample = mine
+            view.own_trail.add(sample.t, sample.theta, self._w_tip(sample), self._geo.arm)
+        own = prefs.draws_own_beam or separate
         with view.client.atomic():
+            if separate and view.hub is None:
+                view.hub = scene.add_frame("/hub", show_axes=False)
+                view.ghost = scene.add_frame("/ghost", show_axes=False)
+            elif not separate and view.hub is not None:
+                view.hub.remove()
+                view.ghost.remove()
+                view.hub = view.ghost = None
+            if separate:
+                view.hub.wxyz = quat_z(sample.theta)
+                view.ghost.wxyz = quat_z(sample.reference)
             if prefs.ghost == (view.ghost_hidden is not None):
                 if prefs.ghost:
                     view.ghost_hidden.remove()
@@ -385,17 +523,39 @@ class BeamScene:
                 view.gauges.points = pose.gauge_points
                 view.gauges.colors = pose.gauge_colors
                 if prefs.trail:
-                    view.trail.points, view.trail.colors = self._trail.segments(
+                    trail = view.own_trail if separate else self._trail
+                    view.trail.points, view.trail.colors = trail.segments(
                         self._geo.arm, prefs.exaggeration
                     )
         view.client.flush()
+        if separate:
+            pose = self._pose(sample, prefs.exaggeration, prefs.strain_scale)
+            view.shown = {
+                "t": sample.t,
+                "hub_angle": sample.theta,
+                "reference": sample.reference,
+                "tip": list(pose.tip),
+                "exaggeration": prefs.exaggeration,
+            }
+        else:
+            view.shown = None
         view.dirty = False
 
     # --- drawing --------------------------------------------------------------------------
     def _submit(self, sample: SceneInput) -> None:
         with self._lock:
-            self._pending = sample
+            self._live = sample
             self._updates += 1
+            if self._shared is None:
+                self._pending = sample
+            else:  # everyone sees the replay; only viewers who went back to live see this
+                live_views = [v for v in self._views.values() if v.own == LIVE]
+                if not live_views:
+                    return
+                for v in live_views:
+                    v.dirty = True
+                if self._pending is None:
+                    self._pending = self._shared
         self._wake.set()
 
     def _redraw(self) -> None:
@@ -403,7 +563,7 @@ class BeamScene:
         self._force_send = True
         with self._lock:
             if self._pending is None:
-                self._pending = self._last
+                self._pending = self._shared if self._shared is not None else self._last
         self._wake.set()
 
     def _run(self) -> None:
@@ -429,6 +589,9 @@ class BeamScene:
             except Exception as exc:  # keep drawing later frames; report the first failure
                 if self._render_error is None:
                     self._render_error = exc
+
+    def _w_tip(self, sample: SceneInput) -> float:
+        return float(self._geo.phi_tip @ self._geo.fit_modal(sample.q))
 
     def _pose(self, sample: SceneInput, exaggeration: float, strain_scale: float) -> BeamPose:
         return self._geo.pose(
@@ -470,7 +633,11 @@ class BeamScene:
                     nodes.trail.colors = trail_colors
                 self._server.flush()
             with self._lock:
-                views = [v for v in self._views.values() if v.dirty or (send and v.beam)]
+                views = [
+                    v
+                    for v in self._views.values()
+                    if v.dirty or (send and v.beam and not isinstance(v.own, SceneInput))
+                ]
             for view in views:
                 self._draw_view(view, sample)
             self._publish(sample, pose, k)
@@ -515,3 +682,7 @@ class BeamScene:
             or not np.array_equal(colors, last[3])
             or trail != last[4]
         )
+
+
+def _as_input(sample: Mapping[str, float] | SceneInput) -> SceneInput:
+    return sample if isinstance(sample, SceneInput) else SceneInput.from_mapping(sample)

@@ -454,6 +454,7 @@ PLOT_BOXES = """() => {
 ELEMENT_BOXES = """(sels) => sels.flatMap((sel) => [...document.querySelectorAll(sel)].map((e) => {
   const r = e.getBoundingClientRect();
   return { sel, text: e.textContent.trim(), x: r.x, y: r.y, w: r.width, h: r.height,
+           shown: e.getClientRects().length > 0,  // false: display none (hidden)
            cut: e.scrollWidth > e.clientWidth + 1 || e.scrollHeight > e.clientHeight + 1 };
 }))"""
 
@@ -523,6 +524,8 @@ def test_layout_at_lecture_room_sizes(browser: Browser, server: Server, screensh
                     problems.append(f"{w}×{h}: {e['sel']} not in the first viewport: {e}")
             toolbar = page.evaluate(ELEMENT_BOXES, [".chart-toolbar"])[0]
             for e in page.evaluate(ELEMENT_BOXES, [".chart-toolbar button", "#span-label"]):
+                if not e["shown"]:
+                    continue  # a hidden control (e.g. "Rejoin the lecturer's replay")
                 if e["cut"] or not _inside(e, toolbar):
                     problems.append(f"{w}×{h}: toolbar {e['text']!r} clipped: {e}")
             page.locator("#runs-card").scroll_into_view_if_needed()

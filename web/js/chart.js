@@ -615,7 +615,8 @@ export class StripChart extends CanvasPlot {
 }
 
 /**
- * A static x–y plot: series [{x, y, label, color, dash, width}] of equal-length arrays.
+ * A static x–y plot: series [{x, y, label, color, dash, width, legend}] of equal-length arrays
+ * (`legend: false` leaves a series out of the legend).
  */
 export class LinePlot extends CanvasPlot {
   constructor(canvas, opts = {}) {
@@ -666,7 +667,8 @@ export class LinePlot extends CanvasPlot {
     const mid = (y0 + y1) / 2;
     y0 = mid - span * 0.55;
     y1 = mid + span * 0.55;
-    this.layoutTop(this.legendWidth(this.series.map((s) => ({ label: s.label }))));
+    const legend = this.series.filter((s) => s.legend !== false).map((s) => ({ label: s.label, color: s.color, dash: s.dash }));
+    this.layoutTop(this.legendWidth(legend));
     this.drawFrame(x0, x1, y0, y1, { xLabel: this.xLabel, vlines: this.vlines, hlines: this.hlines });
     const ctx = this.ctx;
     const r = this.plotRect;
@@ -708,6 +710,6 @@ export class LinePlot extends CanvasPlot {
       ctx.textAlign = "center";
       ctx.fillText(this.message, r.x + r.w / 2, r.y + r.h / 2);
     }
-    this.drawLegend(this.series.map((s) => ({ label: s.label, color: s.color, dash: s.dash })));
+    this.drawLegend(legend);
   }
 }

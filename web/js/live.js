@@ -1,5 +1,7 @@
 // Live panel: the stream into a sample ring, four strip charts built from the sample schema,
-// pause and zoom, the "Now" readouts and the frame-rate line.
+// pause and zoom, the "Now" readouts and the frame-rate line. During a replay ("replay-view"
+// {source} on the bus, from replay.js) the same charts and readouts draw the recorded rows up
+// to the replay time instead; the stream keeps filling the live ring meanwhile.
 
 import { SampleRing, StripChart } from "./chart.js";
 import { $, el } from "./dom.js";
@@ -68,6 +70,11 @@ export class LivePanel {
     this.lastReadout = 0;
     this.readouts = [];
     const wsUrl = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/api/stream`;
+    this.replay = null; // a ReplaySource while a recorded run is replayed
+    ctx.bus.on("replay-view", ({ source }) => {
+      this.replay = source || null;
+      if (this.replay && this.view.paused) this.setPaused(false);
+    });
     this.stream = new LiveStream(wsUrl, {
       onFrame: (frame) => this.onFrame(frame),
       onStatus: (connected) => {
@@ -146,6 +153,11 @@ export class LivePanel {
   // --- the window shown: live (last `span` seconds) or paused on a frozen copy -------------
   currentWindow() {
     const v = this.view;
+    if (this.replay) {
+      const src = this.replay;
+      const tEnd = src.length ? src.last("t") : 0;
+      return [src, tEnd - v.span, tEnd];
+    }
     if (v.paused) return [v.frozen, v.t0, v.t1];
     const tEnd = this.ring.length ? this.ring.last("t") : v.span;
     return [this.ring, tEnd - v.span, tEnd];
@@ -217,7 +229,7 @@ export class LivePanel {
     let dragStart = null;
     canvas.addEventListener("pointerdown", (e) => {
       const t = chart.timeAt(e.clientX);
-      if (t === null) return;
+      if (t === null || this.replay) return; // a replay is scrubbed on its own bar
       if (!this.view.paused) this.setPaused(true);
       dragStart = t;
       canvas.setPointerCapture(e.pointerId);
@@ -262,6 +274,7 @@ export class LivePanel {
     const [src, t0, t1] = this.currentWindow();
     const start = performance.now();
     for (const c of this.charts) c.draw(src, t0, t1);
+    if (src === this.replay) src.markDrawn();
     this.stats.lastDrawMs = performance.now() - start;
     this.drawTimes.push(this.stats.lastDrawMs);
     if (this.drawTimes.length > 240) this.drawTimes.shift();
@@ -284,9 +297,10 @@ export class LivePanel {
     const pacer = this.pacer;
     const capped = this.ctx.state.view3d && pacer.win && pacer.fps < VIEW_FPS_MAX ? ` · 3D ≤ ${pacer.fps} fps` : "";
     $("#stats").textContent = `charts ${this.stats.chartFps} fps · stream ${s.fps} frames/s${s.lostFrames ? ` · ${s.lostFrames} lost` : ""}${capped}`;
-    if (!this.ring.length) return;
+    const src = this.replay || this.ring;
+    if (!src.length) return;
     for (const r of this.readouts) {
-      const v = this.ring.last(r.key);
+      const v = src.last(r.key);
       const digits = r.unit === "s" ? 2 : 3;
       let text = `${(v * r.scale).toFixed(digits)} ${r.unit}`;
       if (r.unit === "rad") text += ` (${((v * 180) / Math.PI).toFixed(1)}°)`;
@@ -295,8 +309,15 @@ export class LivePanel {
   }
 
   // --- for tests and for the curious (window.flexlab) --------------------------------------
-  /** The streamed value of `field` at the first sample with t >= `t` (NaN if none yet). */
+  /** The sample columns the charts draw (what a replay fetches). */
+  chartKeys() {
+    return [...new Set(this.charts.flatMap((c) => c.series.map((s) => s.key)))];
+  }
+
+  /** The streamed value of `field` at the first sample with t >= `t` (NaN if none yet); during
+   * a replay, the recorded value among the rows loaded ([s] from the run's first row). */
   valueAt(field, t) {
+    if (this.replay) return this.replay.valueAt(field, t);
     const i = this.ring.lowerBound(t);
     return i < this.ring.length && this.ring.cols.has(field) ? this.ring.get(field, i) : NaN;
   }

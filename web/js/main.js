@@ -7,10 +7,14 @@ import { ControllerPanel } from "./controller.js";
 import { toast } from "./dom.js";
 import { bindEstopKey } from "./keyboard.js";
 import { LeasePanel } from "./lease.js";
+import { LecturerPanel } from "./lecturer.js";
 import { LivePanel } from "./live.js";
 import { ModelPanel } from "./model.js";
+import { OverlayPanel } from "./overlay.js";
 import { FramePacer, VIEW_FPS_MAX } from "./pacer.js";
+import { QueuePanel } from "./queue.js";
 import { ReferencePanel } from "./reference.js";
+import { ReplayPanel } from "./replay.js";
 import { RunPanel } from "./run.js";
 import { RunsPanel } from "./runs.js";
 import { loadSchema } from "./schema.js";
@@ -28,12 +32,16 @@ const ctx = createContext();
 const { api, bus, state, explain } = ctx;
 
 const live = new LivePanel(ctx, { maxFps, pacer });
+const queue = new QueuePanel(ctx); // the class queue; the lease panel follows its answers
 const lease = new LeasePanel(ctx);
+const lecturer = new LecturerPanel(ctx);
 const controller = new ControllerPanel(ctx);
 const reference = new ReferencePanel(ctx);
 const runPanel = new RunPanel(ctx, { beforeRun: () => reference.apply() });
 const runs = new RunsPanel(ctx);
 const model = new ModelPanel(ctx);
+const overlay = new OverlayPanel(ctx);
+const replay = new ReplayPanel(ctx, { columns: () => live.chartKeys() }); // before the 3D view: its view tag
 const view3d = new View3dPanel(ctx, { pacer, pageFps: () => live.stats.pageFps });
 const poller = new StatePoller(ctx);
 
@@ -43,7 +51,10 @@ window.flexlab = {
   stats: live.stats,
   pacer,
   ring: live.ring,
-  panels: { live, lease, controller, reference, run: runPanel, runs, model, view3d },
+  panels: { live, queue, lecturer, lease, controller, reference, run: runPanel, runs, model, view3d, overlay, replay },
+  replay: () => replay.status(),
+  overlay: () => overlay.snapshot(),
+  bus,
   valueAt: (field, t) => live.valueAt(field, t),
   maxAbs: (field) => live.maxAbs(field),
   drawMsMedian: () => live.drawMsMedian(),
@@ -92,8 +103,10 @@ async function main() {
   }
   live.start(state.schema);
   runPanel.updateButtons();
-  await lease.refresh();
+  await lecturer.restore(); // before the first queue answer: it is asked with the lecturer token
+  await queue.start();
   await Promise.all([loadControls(), model.load(), runs.load(), poller.start()]);
+  replay.start();
   window.addEventListener("resize", () => {
     if (runs.plot.series.length) runs.plot.draw();
     model.plot.draw();

@@ -1,6 +1,9 @@
-// Runs panel: the recorded runs (GET /api/runs: RunMeta summaries, oldest first), how each
-// ended, its cycle and row counts, its metrics; the plot of one run from its CSV with the
-// gain and controller changes it recorded (GET /api/runs/{id}: events).
+// Runs panel: the recorded runs (GET /api/runs: RunMeta summaries, oldest first), who ran
+// each (its operator, with a filter by operator), how each ended, its cycle and row counts,
+// its metrics; the plot of one run from its CSV with the gain and controller changes it
+// recorded (GET /api/runs/{id}: events). A checkbox per run selects 2–6 of them for
+// "Compare" (announced on the bus as "compare-open" {ids}; overlay.js draws it), and
+// "Replay" announces "replay-open" {run_id} (the replay panel listens).
 
 import { LinePlot } from "./chart.js";
 import { $, el, human, toast } from "./dom.js";
@@ -8,6 +11,11 @@ import { $, el, human, toast } from "./dom.js";
 const REFRESH_MS = 15000;
 const FINISHING_RETRY_MS = 500; // metrics are written a moment after a run ends
 const ANGLE_COLORS = ["#0550ae", "#1a7f37", "#8250df"];
+// GET /api/runs/compare takes 2–6 runs (server/run_compare.py MIN_RUNS, MAX_RUNS).
+export const COMPARE_MIN = 2;
+export const COMPARE_MAX = 6;
+const ALL_OPERATORS = ""; // the filter's value for "every operator"
+const NO_OPERATOR = "\u0000none"; // the filter's value for runs recorded without a name
 
 function num(v, digits = 3) {
   return typeof v === "number" && Number.isFinite(v) ? String(parseFloat(v.toPrecision(digits))) : null;
@@ -97,6 +105,14 @@ function parseCsv(text) {
   return Object.fromEntries(header.map((h, j) => [h, cols[j]]));
 }
 
+/** Why Compare is disabled for `n` selected runs, or "" when it is enabled. */
+export function compareReason(n) {
+  if (n === 0) return `select ${COMPARE_MIN}–${COMPARE_MAX} runs to compare`;
+  if (n < COMPARE_MIN) return `${n} selected: select at least ${COMPARE_MIN}`;
+  if (n > COMPARE_MAX) return `${n} selected: at most ${COMPARE_MAX} can be compared`;
+  return "";
+}
+
 export class RunsPanel {
   constructor(ctx) {
     this.ctx = ctx;
@@ -104,8 +120,23 @@ export class RunsPanel {
     this.selected = null;
     this.retry = null;
     this.rows = new Map(); // run id -> {key: its JSON, tr}
+    this.checked = new Set(); // run ids ticked for Compare (as numbers)
+    this.refused = ""; // why the last tick was refused (a 7th run), until the selection changes
+    this.operator = ALL_OPERATORS; // the operator filter
     this.plot = new LinePlot($("#run-plot"), { title: "Run angles", unit: "rad", minSpan: 0.1 });
     $("#runs-refresh").addEventListener("click", () => this.load());
+    $("#runs-operator").addEventListener("change", (e) => {
+      this.operator = e.target.value;
+      this.applyFilter();
+    });
+    $("#runs-compare").addEventListener("click", () => this.compare());
+    $("#runs-clear").addEventListener("click", () => {
+      this.checked.clear();
+      this.refused = "";
+      for (const box of document.querySelectorAll("#runs-body input.run-pick")) box.checked = false;
+      this.updateCompare();
+    });
+    this.updateCompare();
     ctx.bus.on("mode", ({ was }) => was === "RUNNING" && this.load());
     ctx.bus.on("runs-changed", () => this.load());
     setInterval(() => this.load(), REFRESH_MS);
@@ -119,7 +150,6 @@ export class RunsPanel {
       return;
     }
     const runs = [...this.runs].reverse();
-    $("#runs-status").textContent = runs.length ? `${runs.length} recorded run${runs.length > 1 ? "s" : ""}` : "No runs yet — press Run";
     // A row is rebuilt only when its run changed: a button under the pointer stays put.
     const rows = new Map();
     for (const r of runs) {
@@ -131,22 +161,113 @@ export class RunsPanel {
     const body = $("#runs-body");
     const wanted = runs.map((r) => rows.get(r.id).tr);
     if (wanted.length !== body.children.length || wanted.some((tr, i) => body.children[i] !== tr)) body.replaceChildren(...wanted);
+    // A run that is gone (a new data directory) cannot stay selected.
+    for (const id of [...this.checked]) if (!rows.has(id)) this.checked.delete(id);
+    this.updateCompare();
+    this.fillOperators(runs);
+    this.applyFilter();
     // A run just ended: its metrics follow in a moment.
     clearTimeout(this.retry);
     if (runs.some((r) => r.status === "finishing")) this.retry = setTimeout(() => this.load(), FINISHING_RETRY_MS);
   }
 
+  /** The filter's choices: every operator of the runs listed (the choice made is kept). */
+  fillOperators(runs) {
+    const names = [...new Set(runs.map((r) => r.operator).filter((n) => typeof n === "string" && n))];
+    names.sort((a, b) => a.localeCompare(b));
+    const anonymous = runs.some((r) => !r.operator);
+    const wanted = [[ALL_OPERATORS, "all operators"], ...names.map((n) => [n, n])];
+    if (anonymous) wanted.push([NO_OPERATOR, "(no name)"]);
+    if (this.operator !== ALL_OPERATORS && !wanted.some(([v]) => v === this.operator)) {
+      wanted.push([this.operator, this.operator]); // keep a choice whose runs are gone
+    }
+    const select = $("#runs-operator");
+    const have = [...select.options].map((o) => o.value);
+    if (have.length !== wanted.length || wanted.some(([v], i) => have[i] !== v)) {
+      select.replaceChildren(...wanted.map(([value, text]) => el("option", { value, textContent: text })));
+    }
+    select.value = this.operator;
+  }
+
+  /** Show only the chosen operator's runs; say how many are shown. */
+  applyFilter() {
+    let shown = 0;
+    for (const { tr } of this.rows.values()) {
+      const op = tr.dataset.operator;
+      const keep = this.operator === ALL_OPERATORS || (this.operator === NO_OPERATOR ? op === "" : op === this.operator);
+      tr.hidden = !keep;
+      if (keep) shown += 1;
+    }
+    const total = this.rows.size;
+    const line = $("#runs-status");
+    if (!total) line.textContent = "No runs yet — press Run";
+    else if (shown === total) line.textContent = `${total} recorded run${total > 1 ? "s" : ""}`;
+    else line.textContent = `${shown} of ${total} runs (${this.operator === NO_OPERATOR ? "no name" : this.operator})`;
+  }
+
+  /** Compare is enabled for 2–6 selected runs; otherwise the reason is shown beside it, as is
+   * `this.refused` (why the last tick was not taken) until the selection changes. */
+  updateCompare() {
+    const refused = this.refused;
+    const n = this.checked.size;
+    const reason = compareReason(n);
+    const button = $("#runs-compare");
+    button.disabled = Boolean(reason);
+    button.textContent = n ? `Compare ${n}` : "Compare";
+    button.title = reason || `Overlay runs ${this.selectedIds().join(", ")} and compare their metrics`;
+    const line = $("#runs-compare-reason");
+    line.textContent = refused || reason;
+    line.classList.toggle("refused", Boolean(refused));
+    $("#runs-clear").hidden = n === 0;
+  }
+
+  /** The ticked runs, oldest first. */
+  selectedIds() {
+    return [...this.checked].sort((a, b) => a - b);
+  }
+
+  compare() {
+    const ids = this.selectedIds();
+    if (compareReason(ids.length)) return;
+    this.ctx.bus.emit("compare-open", { ids });
+  }
+
   row(r) {
-    const tr = el("tr", { dataset: { runId: r.id, status: r.status } });
+    const operator = typeof r.operator === "string" ? r.operator : "";
+    const tr = el("tr", { dataset: { runId: r.id, status: r.status, operator } });
     if (String(r.id) === String(this.selected)) tr.classList.add("selected");
     const end = endState(r);
     const endCell = el("td", { className: `run-end ${end.cls}`, title: end.reason || "" }, el("b", {}, end.text));
     if (end.reason && end.cls === "bad") endCell.append(el("div", { className: "reason" }, end.reason));
+    const pick = el("input", {
+      type: "checkbox",
+      className: "run-pick",
+      checked: this.checked.has(Number(r.id)),
+      title: `Select run ${r.id} to compare`,
+      ariaLabel: `select run ${r.id}`,
+    });
+    pick.addEventListener("change", () => {
+      if (pick.checked && this.checked.size >= COMPARE_MAX) {
+        // A 7th run is refused at the tick, with the reason beside Compare (kept through
+        // the list's refreshes until the selection changes).
+        pick.checked = false;
+        this.refused = `at most ${COMPARE_MAX} runs can be compared: untick one first (run ${r.id} not selected)`;
+        this.updateCompare();
+        return;
+      }
+      this.refused = "";
+      if (pick.checked) this.checked.add(Number(r.id));
+      else this.checked.delete(Number(r.id));
+      this.updateCompare();
+    });
+    pick.addEventListener("dblclick", (e) => e.stopPropagation());
     tr.append(
+      el("td", { className: "pick" }, pick),
       el("td", {}, String(r.id)),
       el("td", {}, r.started_at ? new Date(r.started_at * 1000).toLocaleTimeString([], { hour12: false }) : "–"),
-      el("td", {}, human(r.controller?.name ?? "–")),
-      el("td", {}, human(r.reference?.kind ?? "–")),
+      el("td", { className: "operator", title: operator }, operator || "–"),
+      // Controller and reference in one cell (the table keeps its width at 1280 px).
+      el("td", { className: "law" }, human(r.controller?.name ?? "–"), el("div", { className: "ref" }, human(r.reference?.kind ?? "–"))),
       endCell,
       el("td", { className: "num" }, recordedDuration(r)),
       // Skipped cycles and lost samples are shown in the warning colour: the record has gaps.
@@ -162,7 +283,10 @@ export class RunsPanel {
       href: `/api/runs/${encodeURIComponent(r.id)}/data.csv`,
       download: r.csv_filename,
     });
-    tr.append(el("td", { className: "run-actions" }, el("div", {}, plot, csv)));
+    const replay = el("button", { className: "small", textContent: "Replay", type: "button", title: `Replay run ${r.id} in the charts and the 3D view` });
+    replay.disabled = r.status === "recording" || r.status === "finishing";
+    replay.addEventListener("click", () => this.ctx.bus.emit("replay-open", { run_id: Number(r.id) }));
+    tr.append(el("td", { className: "run-actions" }, el("div", {}, plot, csv, replay)));
     tr.addEventListener("dblclick", () => this.show(r.id));
     return tr;
   }
