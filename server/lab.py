@@ -42,6 +42,7 @@ from .pump import Pump
 from .recorder import RunRecorder, json_safe
 from .recording import Recording
 from .rig import Rig
+from .run_data import ensure_sidecar
 from .simulation import Simulator, children_ignore_sigint
 from .status import Status
 from .stream import StreamHub
@@ -82,6 +83,7 @@ class Lab:
                 [(c.name, c.unit) for c in self.schema.columns],
                 schema=self.schema.to_json(),
                 rate_hz=self.rate_hz,
+                on_closed=ensure_sidecar,
             )
         except OSError:
             loop.shutdown()  # do not leave a loop process behind a refused start

@@ -160,8 +160,13 @@ class RunRecorder:
         *,
         schema: dict[str, Any] | None = None,
         rate_hz: float = 1000.0,
+        on_closed: Callable[[Path], object] | None = None,
     ) -> None:
         self.data_dir = Path(data_dir)
+        # Called with the run's folder once its metadata is final, in the closing worker
+        # thread (the server builds the run's binary column file there, so the first replay
+        # or envelope of a long run does not wait for a parse of its CSV).
+        self._on_closed = on_closed
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self.fields = [name for name, _ in columns]
         self._header = ",".join(f"{name} [{unit}]" for name, unit in columns) + "\n"
@@ -483,6 +488,11 @@ class RunRecorder:
         a.meta["status"] = a.meta.pop("final_status", "complete")
         with self._lock:
             self._save(a.run_id, a.meta)
+        if self._on_closed is not None:
+            try:
+                self._on_closed(a.path)
+            except Exception as exc:  # noqa: BLE001 - a bonus too (disk full): built on demand
+                log.warning("after closing run %s: %s", a.run_id, exc)
 
     def join(self, timeout: float | None = 5.0) -> None:
         """Wait for metadata writers still finishing (at shutdown)."""

@@ -72,6 +72,13 @@ def test_full_flow_csv_equals_stream(live: LiveServer, operator: httpx.Client) -
         # 1 s of loop time, from the loop's clock: the last RUNNING row is before it, the end
         # row is the cycle that saw it elapse (skipped deadlines may leave a gap before it).
         assert t[-2] - t[0] < 1.0 <= t[-1] - t[0] + 1e-9
+    # The server builds the run's binary column file as it closes the run (after its final
+    # status; polled): the same numbers as the CSV served above.
+    sidecar = live.data_dir / f"run-{run_id:06d}" / "samples.columns.npy"
+    deadline = time.monotonic() + 15
+    while not sidecar.with_suffix(".json").is_file() and time.monotonic() < deadline:
+        time.sleep(0.05)  # polling interval, bounded by the deadline
+    np.testing.assert_array_equal(np.load(sidecar), data.T)
 
 
 def test_run_stopped_by_operator(live: LiveServer, operator: httpx.Client) -> None:

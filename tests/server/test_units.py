@@ -100,3 +100,41 @@ def test_recorder_lists_finishing_and_unreadable_runs_as_interrupted(tmp_path: P
     assert runs[a]["cycles_executed"] == 2 and runs[a]["rows_recorded"] == 2
     assert runs[c]["status"] == "interrupted"
     assert runs[d]["status"] == "interrupted" and "unreadable" in runs[d]["end_reason"]
+
+
+def test_a_closed_run_gets_its_column_file_at_once(tmp_path: Path) -> None:
+    """The server's close hook (``ensure_sidecar``) runs once the run is final: the first
+    replay or envelope of a run then reads the binary file, not a parse of the CSV."""
+    from server.run_data import SIDECAR, ensure_sidecar
+
+    closed: list[Path] = []
+
+    def hook(path: Path) -> None:
+        closed.append(path)
+        ensure_sidecar(path)
+
+    rec = RunRecorder(tmp_path, [("t", "s"), ("mode", "1")], on_closed=hook)
+    run_id = rec.open({"reference": {"kind": "step", "amplitude": 0.1}})
+    rec.started(10)
+    rows = np.column_stack([5.0 + 0.001 * np.arange(50), np.ones(50)])
+    rec.append(rows, 10)
+    rec.finish({"end_seq": 59, "end_reason": "run complete"}, wait=True)
+    run_dir = tmp_path / run_dir_name(run_id)
+    assert closed == [run_dir]
+    assert rec.get(run_id)["status"] == "complete"  # final before the hook ran
+    columns = np.load(run_dir / SIDECAR)
+    # Independent of the recorder's reader: numpy's own parse of the CSV it wrote.
+    from_csv = np.loadtxt(run_dir / "samples.csv", delimiter=",", skiprows=1)
+    np.testing.assert_array_equal(columns, from_csv.T)
+
+
+def test_a_failing_close_hook_leaves_the_run_complete(tmp_path: Path) -> None:
+    def hook(path: Path) -> None:
+        raise OSError(28, "No space left on device")
+
+    rec = RunRecorder(tmp_path, [("t", "s"), ("mode", "1")], on_closed=hook)
+    run_id = rec.open({})
+    rec.started(0)
+    rec.append(np.array([[0.0, 1.0], [0.001, 1.0]]), 0)
+    rec.finish({"end_seq": 1, "end_reason": "run complete"}, wait=True)
+    assert rec.get(run_id)["status"] == "complete"
