@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import json
 import multiprocessing as mp
 import os
 import platform
@@ -52,6 +51,7 @@ from bench_server import (  # noqa: E402 - after the path set-up
     loop_pid,
     start_server,
     stream_clients,
+    until_complete,
 )
 
 VIEWERS_PER_PROCESS = 50
@@ -244,14 +244,9 @@ def main() -> None:
         httpx.put(url + "/api/reference", json=sine, headers=auth).raise_for_status()
         time.sleep(3.0)  # warm-up: the loop and viser settle after start
         for n_view, n_stream in ((0, 0), (args.viewers, args.streams)):
-            # A run the supervisor ends early (a starved host) is repeated, up to 3 times.
-            for attempt in range(1, 4):
-                r = phase(url, port, proc.pid, auth, n_view, n_stream, args.seconds)
-                r["attempts"] = attempt
-                print(json.dumps(r), flush=True)
-                if r["end_reason"] == "run complete":
-                    break
-            rows.append(r)
+            rows.append(until_complete(
+                lambda v=n_view, m=n_stream: phase(url, port, proc.pid, auth, v, m, args.seconds)
+            ))  # fmt: skip
     finally:
         proc.send_signal(2)
         proc.wait(30)

@@ -189,6 +189,18 @@ def rest_load(url: str, token: str, seconds: float, rate: float, out: mp.Queue) 
     out.put({"lat": lat, "errors": errors})
 
 
+def until_complete(measure: Any, attempts: int = 3) -> dict[str, Any]:
+    """``measure()`` again while its run ended early (a starved host), up to ``attempts``
+    times; the row says how many it took."""
+    for attempt in range(1, attempts + 1):
+        r = measure()
+        r["attempts"] = attempt
+        print(json.dumps(r), flush=True)
+        if r["end_reason"] == "run complete":
+            break
+    return r
+
+
 # --- one phase ----------------------------------------------------------------------------
 def phase(
     url: str, port: int, server_pid: int, token: str, n_clients: int, seconds: float
@@ -294,13 +306,9 @@ def main() -> None:
         for n in args.clients:
             # A run the supervisor cut short (overruns on a starved host) is run again, up to
             # three times; the table says how many attempts each row took.
-            for attempt in range(1, 4):
-                r = phase(url, port, proc.pid, token, n, args.seconds)
-                r["attempts"] = attempt
-                print(json.dumps(r), flush=True)
-                if r["end_reason"] == "run complete":
-                    break
-            rows.append(r)
+            rows.append(
+                until_complete(lambda n=n: phase(url, port, proc.pid, token, n, args.seconds))
+            )
     finally:
         proc.send_signal(2)
         proc.wait(30)

@@ -24,7 +24,7 @@ import httpx
 import pytest
 from browser_harness import E2E_CHART_FPS, Server
 
-from tests.server.server_harness import LECTURER_TOKEN, wait_run_closed
+from tests.server.server_harness import LECTURER_TOKEN, wait_for, wait_run_closed
 
 pytest.importorskip("playwright.sync_api")
 from playwright.sync_api import Browser, Page, expect  # noqa: E402
@@ -37,16 +37,6 @@ LECTURER = {"Authorization": f"Bearer {LECTURER_TOKEN}"}
 
 
 # --- the runs, and what their files say ---------------------------------------------------
-def _wait(predicate: Any, timeout: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what}: not within {timeout} s")
-        time.sleep(0.02)  # polling interval, bounded by the deadline
-
 
 def _loop_t(api: httpx.Client) -> float:
     return float(api.get("/api/state").json()["sample"]["t"])
@@ -61,7 +51,7 @@ def _record(
     for _ in range(3):  # a FAULT from a starved loop on a loaded machine: run again
         if api.get("/api/state").json()["mode"] != "IDLE":
             api.post("/api/reset", headers=auth)
-            _wait(lambda: api.get("/api/state").json()["mode"] == "IDLE", 10, "IDLE")
+            wait_for(lambda: api.get("/api/state").json()["mode"] == "IDLE", 10, "IDLE")
         r = api.put(
             "/api/controller", json={"name": "joint_pd", "gains": {"kp": 2.0, "kd": 0.5}},
             headers=auth,
@@ -75,10 +65,10 @@ def _record(
         run_id = int(r.json()["run_id"])
         if changes:
             t0 = _loop_t(api)
-            _wait(lambda t0=t0: _loop_t(api) > t0 + 0.6, 10, "0.6 s into the run")
+            wait_for(lambda t0=t0: _loop_t(api) > t0 + 0.6, 10, "0.6 s into the run")
             r = api.patch("/api/controller/gains", json={"gains": {"kp": 4.0}}, headers=auth)
             assert r.status_code == 200, r.text
-            _wait(lambda t0=t0: _loop_t(api) > t0 + 1.2, 10, "1.2 s into the run")
+            wait_for(lambda t0=t0: _loop_t(api) > t0 + 1.2, 10, "1.2 s into the run")
             r = api.put("/api/controller", json={"name": "passivity_pid"}, headers=auth)
             assert r.status_code == 200, r.text
         meta = wait_run_closed(api, run_id, timeout=30)
@@ -258,7 +248,7 @@ def test_scrubbed_time_shows_the_recorded_tip_in_3d_and_charts(
     assert want["t"] < t_s  # between rows (a loaded machine may skip cycles: no 1 ms bound)
     # The server's scene for this tab (its own viser client, tagged by the relay).
     phase("scrubbed")
-    view = _wait(
+    view = wait_for(
         lambda: (
             (v := view_of(api, student)).get("source") == "replay"
             and abs(v["t"] - want["t"]) < 1e-9
@@ -328,7 +318,7 @@ def test_play_pause_speeds_and_event_steps(
         press(student, "#replay-play")
         student.wait(f"flexlab.replay().speed === {speed} && flexlab.replay().playing")
         assert _rate(student) == pytest.approx(speed, rel=0.02)
-        clock = _wait(lambda s=speed: (c := view_of(api, student).get("clock")) and
+        clock = wait_for(lambda s=speed: (c := view_of(api, student).get("clock")) and
                       c["speed"] == s and c, 10, "the 3D clock's speed")  # fmt: skip
         assert clock["playing"] is True
     # Pause: the time stands still while frames go on being drawn.
@@ -373,8 +363,8 @@ def test_lecturer_shows_a_replay_to_everyone(
     student.wait(f"flexlab.valueAt('hub_angle', {want['t']}) === {want['hub_angle']!r}")
     assert student.replay()["t"] == pytest.approx(t_s, abs=0.06)  # follows within 50 ms drift
     # ... and its 3D view: the shared scene, which draws run 2's row at that time.
-    _wait(lambda: view_of(api, student).get("source") == "shared", 20, "shared 3D view")
-    viz = _wait(
+    wait_for(lambda: view_of(api, student).get("source") == "shared", 20, "shared 3D view")
+    viz = wait_for(
         lambda: (v := api.get("/api/viz").json()) and abs(v["t"] - want["t"]) < 1e-9 and v,
         20,
         "the shared scene drawing the lecturer's row",
@@ -389,11 +379,11 @@ def test_lecturer_shows_a_replay_to_everyone(
     student.wait("!flexlab.replay().active")
     expect(student.page.locator("#replay-bar")).to_be_hidden()
     expect(student.page.locator("#replay-rejoin")).to_be_visible()
-    _wait(lambda: view_of(api, student).get("source") == "live", 20, "its 3D view live")
+    wait_for(lambda: view_of(api, student).get("source") == "live", 20, "its 3D view live")
     assert api.get("/api/replay").json()["active"] is True  # the others still see it
     press(student, "#replay-rejoin")
     student.wait(f"flexlab.replay().mode === 'shared' && flexlab.replay().run_id === {rid}")
-    _wait(lambda: view_of(api, student).get("source") == "shared", 20, "shared 3D view again")
+    wait_for(lambda: view_of(api, student).get("source") == "shared", 20, "shared 3D view again")
     # The lecturer ends it: everyone is live again.
     press(lecturer, "#replay-share")
     lecturer.wait("!flexlab.replay().active")
@@ -408,7 +398,7 @@ def test_estop_works_during_a_replay(student: Tab, api: httpx.Client, runs: list
     expect(student.page.locator("#replay-bar")).to_be_visible()
     assert api.get("/api/state").json()["mode"] == "IDLE"
     press(student, "#estop")
-    _wait(lambda: api.get("/api/state").json()["mode"] == "ESTOP", 10, "ESTOP")
+    wait_for(lambda: api.get("/api/state").json()["mode"] == "ESTOP", 10, "ESTOP")
     student.wait("document.body.dataset.mode === 'ESTOP'")
     assert student.replay()["active"]  # the replay goes on; the rig is stopped
     r = api.post("/api/reset", headers=LECTURER)

@@ -163,6 +163,18 @@ class StreamRecorder:
         return out
 
 
+def wait_for(predicate: Any, timeout: float, what: str) -> Any:
+    """Poll ``predicate()`` until it returns something truthy (returned), within ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what}: not within {timeout} s")
+        time.sleep(0.02)  # polling interval, bounded by the deadline
+
+
 def wait_run_closed(client: Any, run_id: int, timeout: float = 15.0) -> dict:
     """A run's metadata once the recorder closed it (polled: the server decides when)."""
     deadline = time.monotonic() + timeout

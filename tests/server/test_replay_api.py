@@ -9,16 +9,14 @@ from __future__ import annotations
 
 import csv
 import math
-import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import httpx
 import pytest
 
 from tests.server.recorded_runs import RunSpec, write_runs
-from tests.server.server_harness import LECTURER_TOKEN, start_server
+from tests.server.server_harness import LECTURER_TOKEN, start_server, wait_for
 
 LECTURER = {"Authorization": f"Bearer {LECTURER_TOKEN}"}
 STUDENT = {"Authorization": "Bearer not-the-lecturer"}
@@ -68,16 +66,6 @@ def error_field(r: httpx.Response) -> str | None:
     body = r.json()
     return body.get("field") if isinstance(body, dict) else None
 
-
-def wait_for(predicate: Any, timeout: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what}: not within {timeout} s")
-        time.sleep(0.02)  # polling interval, bounded by the deadline
 
 
 def test_no_replay_at_start(served: tuple[httpx.Client, Path]) -> None:
