@@ -15,7 +15,7 @@ from starlette.requests import HTTPConnection
 
 from .lab import Lab
 
-__all__ = ["LabDep", "OperatorDep", "TokenDep", "get_lab", "bearer_token"]
+__all__ = ["LabDep", "LecturerDep", "OperatorDep", "TokenDep", "get_lab", "bearer_token"]
 
 _bearer = HTTPBearer(
     auto_error=False,
@@ -45,6 +45,18 @@ def require_operator(
     return lab.lease.require(token)
 
 
+def require_lecturer(
+    lab: Annotated[Lab, Depends(get_lab)],
+    token: Annotated[str | None, Depends(bearer_token)],
+) -> str:
+    """The lecturer token; raises LeaseError (401/403) otherwise. As a dependency it is checked
+    before the body is validated, so a caller without the token learns that first."""
+    lab.lease.queue.require_lecturer(token)
+    assert token is not None  # require_lecturer refused None
+    return token
+
+
 LabDep = Annotated[Lab, Depends(get_lab)]
 TokenDep = Annotated[str | None, Depends(bearer_token)]
 OperatorDep = Annotated[str, Depends(require_operator)]
+LecturerDep = Annotated[str, Depends(require_lecturer)]

@@ -23,7 +23,7 @@ from fastapi import Path as PathParam
 from pydantic import Field, model_validator
 from starlette.requests import HTTPConnection
 
-from ..deps import LabDep, TokenDep
+from ..deps import LecturerDep
 from ..errors import LabError
 from ..recorder import RunNotFound
 from ..replay import SPEED_MAX, SPEED_MIN, ReplayClock, ReplayService
@@ -143,12 +143,10 @@ def read_replay(conn: HTTPConnection) -> dict[str, Any]:
 @router.post("/replay", response_model=ReplayState)
 def start_replay(
     conn: HTTPConnection,
-    lab: LabDep,
-    token: TokenDep,
+    _lecturer: LecturerDep,
     body: Annotated[ReplayStart, Body(openapi_examples={"run 3": {"value": {"run_id": 3}}})],
 ) -> dict[str, Any]:
     """Lecturer: every viewer's charts and 3D view follow run ``run_id`` until DELETE."""
-    lab.lease.queue.require_lecturer(token)
     service = replay_service(conn)
     frames = _frames(service, body.run_id)
     _check_t(body.t_s, frames.duration_s)
@@ -160,12 +158,10 @@ def start_replay(
 @router.put("/replay", response_model=ReplayState)
 def update_replay(
     conn: HTTPConnection,
-    lab: LabDep,
-    token: TokenDep,
+    _lecturer: LecturerDep,
     body: Annotated[ReplayUpdate, Body(openapi_examples={"pause": {"value": {"playing": False}}})],
 ) -> dict[str, Any]:
     """Lecturer: play/pause, speed or time of the shared replay (409 when none is shown)."""
-    lab.lease.queue.require_lecturer(token)
     service = replay_service(conn)
     clock = service.shared
     if clock is None:
@@ -179,9 +175,8 @@ def update_replay(
 
 
 @router.delete("/replay", response_model=ReplayState)
-def end_replay(conn: HTTPConnection, lab: LabDep, token: TokenDep) -> dict[str, Any]:
+def end_replay(conn: HTTPConnection, _lecturer: LecturerDep) -> dict[str, Any]:
     """Lecturer: end the shared replay; every viewer is back on the live rig."""
-    lab.lease.queue.require_lecturer(token)
     replay_service(conn).end_shared()
     return {"active": False}
 

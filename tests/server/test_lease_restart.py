@@ -11,7 +11,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from server_harness import LECTURER_TOKEN, LiveServer, start_server
+from server_harness import LECTURER_TOKEN, LiveServer, start_server, wait_for
 
 from server.client import LabClient, LabClientError
 
@@ -134,6 +134,9 @@ def test_model_change_only_while_idle(server: LiveServer) -> None:
 
 def test_simulate_leaves_the_live_rig_alone(server: LiveServer) -> None:
     url = server.url
+    # The previous test's lease ended its slot, and a slot's end homes the rig (RUNNING
+    # "homing"): compare against the rig once it is at rest.
+    wait_for(lambda: HTTP.get(url + "/api/state").json()["mode"] == "IDLE", 60, "rig idle")
     before = HTTP.get(url + "/api/state").json()
     body = {
         "controller": {"name": "joint_pd", "gains": {"kp": 1.5, "kd": 0.6}},
