@@ -129,6 +129,14 @@ class Settings(BaseSettings):
     )
     stream_max_clients: int = Field(200, ge=1, le=10_000, description="Stream client cap.")
     scene_hz: float = Field(30.0, gt=0.0, le=120.0, description="[Hz] 3D scene update rate.")
+    scene_process: bool = Field(
+        False,
+        description="Run the 3D scene in its own process (server.viz.SceneProcess), reading "
+        "the loop's shared ring itself: viser encodes and sends every frame once per viewer, "
+        "and in its own process that work runs under the child's GIL, not the server's (a "
+        "class of viewers no longer slows /api/state). Needs the process loop runner; "
+        "otherwise, or if the child cannot start, the scene runs in the server (logged).",
+    )
     simulate_max_duration_s: float = Field(
         30.0, gt=0.0, le=600.0, description="[s] longest virtual-time experiment accepted."
     )

@@ -20,6 +20,7 @@ import importlib.metadata
 import json
 import logging
 import sys
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -103,7 +104,9 @@ class Lab:
             run_max_s=settings.run_max_s,
             data_max_bytes=settings.data_max_bytes,
         )
-        self.scene: viz.BeamScene | None = None
+        self.scene: viz.SceneView | None = None
+        self._scene_ring: Any = None  # the ring a scene process reads (None: in-process)
+        self._scene_ring_lock = threading.Lock()
         self.pump = Pump(
             self.status,
             self.stream,
@@ -159,16 +162,56 @@ class Lab:
             sys.setswitchinterval(self.settings.switch_interval_s)
             self.loop.start()
         if self.settings.viser if scene is None else scene:
-            self.scene = _start_scene(self.loop.model, self.settings)
-            if self.scene is not None:
-                self._scene_columns = viz.SceneColumns.from_schema(self.schema)
+            self._scene_columns = viz.SceneColumns.from_schema(self.schema)
+            self.scene = self._start_scene()
+            if isinstance(self.scene, viz.SceneProcess):
+                self.pump.show = self._follow_ring  # it reads the ring; only a new one matters
+            elif self.scene is not None:
                 self.pump.show = self._show
         self.pump.start()
         if self.settings.simulate_prewarm:
             self.sim.prewarm()
 
+    def _start_scene(self) -> viz.SceneView | None:
+        """The scene in its own process when ``scene_process`` is on and the loop's ring is
+        shared memory; else (or if the child cannot start) in this process."""
+        s = self.settings
+        ring = self.loop.ring
+        shared = isinstance(self.loop, LoopProcess) and ring.shm_name is not None
+        if s.scene_process and not shared:
+            log.warning("scene_process needs the process loop runner; the 3D view runs here")
+        elif s.scene_process:
+            try:
+                with children_ignore_sigint():
+                    scene = viz.SceneProcess(
+                        self.loop.model,
+                        viz.RingRef.of(ring),
+                        self._scene_columns,
+                        host=s.viser_host,
+                        port=s.viser_port,
+                        rate_hz=s.scene_hz,
+                    )
+            except Exception:  # noqa: BLE001 - the in-process scene still serves the view
+                log.exception("the 3D view's process failed to start; drawing it in the server")
+            else:
+                self._scene_ring = ring
+                log.info("the 3D view runs in its own process (pid %s)", scene.pid)
+                return scene
+        return _start_scene(self.loop.model, s)
+
     def _show(self, row: np.ndarray) -> None:
         self.scene.show_row(row, self._scene_columns)
+
+    def _follow_ring(self, _row: np.ndarray | None = None) -> None:
+        """Point a scene process at the loop's ring when the loop was rebuilt (a restarted
+        loop process has a new ring); called by the pump with each shown row and by reset."""
+        ring = self.loop.ring
+        if ring is self._scene_ring or not isinstance(self.scene, viz.SceneProcess):
+            return
+        with self._scene_ring_lock:
+            if ring is not self._scene_ring:
+                self.scene.feed_from(viz.RingRef.of(ring))
+                self._scene_ring = ring
 
     def close(self) -> None:
         """Stop everything; the loop writes the safe command and deactivates the backend."""
@@ -393,6 +436,10 @@ class Lab:
                     self.loop.replace_backend(self.rig.factory())
             self.loop.reset()  # a dead loop respawns with a fresh rig anyway
         self.status.changed()
+        try:
+            self._follow_ring()
+        except Exception:  # noqa: BLE001 - the view is optional
+            log.exception("the 3D view's process could not follow the new loop")
         status = self.status.get(fresh=True)
         return {"mode": status["mode"], "reason": status["reason"]}
 

@@ -6,7 +6,12 @@ waits for the same GIL as uvicorn's requests. ``SceneProcess`` runs the ``BeamSc
 child process (spawned, its own GIL) that reads the newest row of the loop's ring
 (``SampleRing`` with ``shared=True``) ``rate_hz`` times a second, so the server never hands it
 a sample. The parent keeps a small handle with what the routes need (``port``, ``model``,
-``snapshot()``, ``viewer_prefs()``, ``set_model()``), answered over a pipe.
+``snapshot()``, ``viewer_prefs()``, ``set_model()``, and replay's ``show_shared()``,
+``show_view()``, ``view_tags()``, ``view_snapshot()``), answered over a pipe (``Op``).
+
+Viewers reach the child's viser through the server's relay (``/viser``), which names the page's
+view tag in a header on its upstream websocket, so per-viewer replay works the same here. Live
+rows keep coming from the ring for every viewer that is not replaying (``BeamScene.show_row``).
 """
 
 from __future__ import annotations
@@ -14,9 +19,10 @@ from __future__ import annotations
 import multiprocessing as mp
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import Any, Literal
 
 import numpy.typing as npt
 
@@ -24,9 +30,9 @@ from controlcore.model import FlexLinkModel
 from controlcore.params import FlexLinkParams
 from controlcore.ring import SampleRing
 
-from .columns import SceneColumns
+from .columns import SceneColumns, SceneInput
 from .controls import ViewerPrefs
-from .scene import SceneSnapshot
+from .scene import LIVE, BeamScene, SceneSnapshot
 
 __all__ = ["RingRef", "SceneProcess"]
 
@@ -50,6 +56,72 @@ def _model_spec(model: FlexLinkModel) -> tuple[dict[str, Any], int]:
     return model.params.to_dict(), model.n_modes
 
 
+#: What the parent may ask the child; each request is ``(op, arg)`` and each answer
+#: ``("ok", value)`` or ``("error", message)``. ``arg`` per op: ``set_model`` a model spec,
+#: ``ring`` a ``RingRef``, ``show_shared`` a ``SceneInput`` or None, ``show_view``
+#: ``(tag, SceneInput | LIVE | None)``, ``view_snapshot`` a tag; the others None.
+Op = Literal[
+    "close",
+    "model",
+    "snapshot",
+    "prefs",
+    "set_model",
+    "ring",
+    "show_shared",
+    "show_view",
+    "view_tags",
+    "view_snapshot",
+]
+ViewSample = SceneInput | str | None  # a recorded row, LIVE, or None (the shared scene)
+
+
+class _Child:
+    """The child's side: a BeamScene drawing the ring's newest row, answering requests."""
+
+    def __init__(self, scene: BeamScene, ring: RingRef, columns: SceneColumns) -> None:
+        self.scene = scene
+        self.columns = columns
+        self.source = SampleRing.attach(ring.shm_name, ring.capacity, ring.width)
+        self.shown = -1
+
+    def draw_newest(self) -> None:
+        seq = self.source.seq
+        if seq > 0 and seq != self.shown:  # a still loop (IDLE, no new rows) sends nothing
+            rows, _ = self.source.read_since(seq - 1, max_rows=1)
+            if rows.shape[0]:
+                self.scene.show_row(rows[-1], self.columns)
+                self.shown = seq
+
+    def answer(self, op: Op, arg: Any) -> Any:
+        scene = self.scene
+        if op == "model":
+            return _model_spec(scene.model)
+        if op == "snapshot":
+            return scene.snapshot()
+        if op == "prefs":
+            return scene.viewer_prefs()
+        if op == "set_model":
+            params, n_modes = arg
+            scene.set_model(FlexLinkModel(FlexLinkParams.from_dict(params), n_modes))
+            return None
+        if op == "ring":
+            self.source.close()
+            self.source = SampleRing.attach(arg.shm_name, arg.capacity, arg.width)
+            self.shown = -1
+            return None
+        if op == "show_shared":
+            scene.show_shared(arg)
+            return None
+        if op == "show_view":
+            tag, sample = arg
+            return scene.show_view(tag, sample)
+        if op == "view_tags":
+            return scene.view_tags()
+        if op == "view_snapshot":
+            return scene.view_snapshot(arg)
+        raise ValueError(f"unknown request {op!r}")
+
+
 def _scene_main(
     conn: Connection,
     model_spec: tuple[dict[str, Any], int],
@@ -61,8 +133,6 @@ def _scene_main(
     rate_hz: float,
 ) -> None:
     """The child: a BeamScene fed from the ring; answers the parent's requests between frames."""
-    from .scene import BeamScene
-
     params, n_modes = model_spec
     scene = BeamScene(
         FlexLinkModel(FlexLinkParams.from_dict(params), n_modes),
@@ -70,45 +140,30 @@ def _scene_main(
         port=port,
         max_fps=max_fps,
     )
-    source = SampleRing.attach(ring.shm_name, ring.capacity, ring.width)
+    child = _Child(scene, ring, columns)
     conn.send(("ready", scene.port))
     period = 1.0 / rate_hz
-    shown = -1
     next_frame = time.monotonic()
     try:
         while True:
             now = time.monotonic()
             if now >= next_frame:
                 next_frame = max(next_frame + period, now)
-                seq = source.seq
-                if seq > 0 and seq != shown:  # a still loop (IDLE, no new rows) sends nothing
-                    rows, _ = source.read_since(seq - 1, max_rows=1)
-                    if rows.shape[0]:
-                        scene.show_row(rows[-1], columns)
-                        shown = seq
+                child.draw_newest()
             if not conn.poll(max(0.0, next_frame - time.monotonic())):
                 continue
             op, arg = conn.recv()
             if op == "close":
                 conn.send(("ok", None))
                 return
-            if op == "snapshot":
-                conn.send(("ok", scene.snapshot()))
-            elif op == "prefs":
-                conn.send(("ok", scene.viewer_prefs()))
-            elif op == "set_model":
-                params, n_modes = arg
-                scene.set_model(FlexLinkModel(FlexLinkParams.from_dict(params), n_modes))
-                conn.send(("ok", None))
-            elif op == "ring":
-                source.close()
-                source = SampleRing.attach(arg.shm_name, arg.capacity, arg.width)
-                shown = -1
-                conn.send(("ok", None))
-            else:
-                conn.send(("error", f"unknown request {op!r}"))
+            try:
+                conn.send(("ok", child.answer(op, arg)))
+            except Exception as exc:  # noqa: BLE001 - tell the parent; keep drawing
+                conn.send(("error", f"{type(exc).__name__}: {exc}"))
+    except (EOFError, OSError):  # the parent is gone
+        return
     finally:
-        source.close()
+        child.source.close()
         scene.close()
 
 
@@ -133,7 +188,6 @@ class SceneProcess:
     ) -> None:
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
-        self._model = model
         self._lock = threading.Lock()  # one request on the pipe at a time
         ctx = mp.get_context("spawn")  # never fork a server full of threads
         self._conn, child = ctx.Pipe()
@@ -148,7 +202,14 @@ class SceneProcess:
         if not self._conn.poll(start_timeout_s):
             self._proc.kill()
             raise RuntimeError(f"the scene process did not start within {start_timeout_s} s")
-        _, self._port = self._conn.recv()
+        try:
+            _, self._port = self._conn.recv()
+        except EOFError:  # it died starting (its traceback went to stderr)
+            self._proc.join(timeout=5.0)
+            self._conn.close()
+            raise RuntimeError(
+                f"the scene process exited while starting (code {self._proc.exitcode})"
+            ) from None
         self._closed = False
 
     @property
@@ -158,20 +219,30 @@ class SceneProcess:
 
     @property
     def model(self) -> FlexLinkModel:
-        return self._model
+        """The model the child draws (asked, so ``/api/viz/model`` shows what it uses)."""
+        params, n_modes = self._ask("model")
+        return FlexLinkModel(FlexLinkParams.from_dict(params), n_modes)
 
     @property
     def alive(self) -> bool:
         return self._proc.is_alive()
 
-    def _ask(self, op: str, arg: Any = None, timeout_s: float = 10.0) -> Any:
+    @property
+    def pid(self) -> int | None:
+        """The child's process id (the process drawing the scene)."""
+        return self._proc.pid
+
+    def _ask(self, op: Op, arg: Any = None, timeout_s: float = 10.0) -> Any:
         with self._lock:
             if self._closed:
                 raise RuntimeError("the scene process is closed")
-            self._conn.send((op, arg))
-            if not self._conn.poll(timeout_s):
-                raise TimeoutError(f"the scene process did not answer {op!r} in {timeout_s} s")
-            status, value = self._conn.recv()
+            try:
+                self._conn.send((op, arg))
+                if not self._conn.poll(timeout_s):
+                    raise TimeoutError(f"the scene process did not answer {op!r} in {timeout_s} s")
+                status, value = self._conn.recv()
+            except (EOFError, OSError) as exc:
+                raise RuntimeError(f"the scene process is gone ({exc!r})") from exc
         if status != "ok":
             raise RuntimeError(value)
         return value
@@ -186,11 +257,35 @@ class SceneProcess:
     def set_model(self, model: FlexLinkModel) -> None:
         """Draw another model's mode shapes, section and gauges."""
         self._ask("set_model", _model_spec(model))
-        self._model = model
 
     def feed_from(self, ring: RingRef) -> None:
         """Read another ring (the loop was rebuilt); the columns stay."""
         self._ask("ring", ring)
+
+    # --- replay (server.replay drives these; see BeamScene) -----------------------------
+    def show_shared(self, sample: Mapping[str, float] | SceneInput | None) -> None:
+        """Every viewer (but those showing their own sample) sees ``sample``; None: live."""
+        self._ask("show_shared", None if sample is None else _as_input(sample))
+
+    def show_view(self, tag: str, sample: Mapping[str, float] | SceneInput | str | None) -> bool:
+        """The viewer(s) tagged ``tag`` see ``sample``, ``LIVE`` or (None) the shared scene;
+        False when no connected viewer has that tag."""
+        own: ViewSample
+        if isinstance(sample, str) and sample != LIVE:
+            raise ValueError(f"a view shows a sample, {LIVE!r} or None, not {sample!r}")
+        if sample is None or sample == LIVE:
+            own = sample
+        else:
+            own = _as_input(sample)
+        return bool(self._ask("show_view", (tag, own)))
+
+    def view_tags(self) -> set[str]:
+        """The view tags of the child's connected viewers."""
+        return self._ask("view_tags")
+
+    def view_snapshot(self, tag: str) -> dict[str, Any] | None:
+        """What the viewer tagged ``tag`` sees (``BeamScene.view_snapshot``), or None."""
+        return self._ask("view_snapshot", tag)
 
     def show_row(self, row: npt.ArrayLike, columns: SceneColumns) -> None:
         """Nothing to do: the child reads the ring itself (kept so callers written for
@@ -216,3 +311,8 @@ class SceneProcess:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _as_input(sample: Mapping[str, float] | SceneInput) -> SceneInput:
+    """A recorded row as the scene draws it (small and picklable for the pipe)."""
+    return sample if isinstance(sample, SceneInput) else SceneInput.from_mapping(sample)

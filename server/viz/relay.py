@@ -24,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import os
 import threading
 from dataclasses import dataclass, field
 from typing import Any
@@ -188,10 +189,12 @@ def _scene_or_503(app: Any) -> SceneView:
 @router.get("/api/viz", summary="State of the 3D view")
 def read_viz_state(request: Request) -> dict[str, Any]:
     """What the 3D view draws now: hub and reference angles [rad], tip position [m], frame rate,
-    viewers and the relay's cap."""
+    viewers, the relay's cap, and ``scene_pid``: the process drawing it (the server's own, or
+    its scene process with ``FLEXLAB_SCENE_PROCESS``)."""
     scene = _scene_or_503(request.app)
     out = scene.snapshot().to_dict()
     out["port"] = scene.port
+    out["scene_pid"] = scene.pid if isinstance(scene, SceneProcess) else os.getpid()
     out["relay"] = relay_limit_of(request.app).to_dict()
     return out
 
