@@ -475,6 +475,11 @@ class ControlLoop:
         return self._stats.ring.shm_name
 
     @property
+    def sentinel(self) -> None:
+        """No child process to watch (``LoopProcess.sentinel`` has one)."""
+        return None
+
+    @property
     def alive(self) -> bool:
         """Cycles are being run: the real-time thread lives, or virtual time (run_for)."""
         if self._closed:

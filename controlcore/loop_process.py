@@ -285,6 +285,12 @@ class LoopProcess:
     def pid(self) -> int | None:
         return self._proc.pid if self._proc is not None else None
 
+    @property
+    def sentinel(self) -> int | None:
+        """A handle ``multiprocessing.connection.wait`` reports ready the moment the child
+        ends (None before it starts): a watcher notices a death at once, with no polling."""
+        return self._proc.sentinel if self._proc is not None else None
+
     def _note_death(self) -> str:
         """Once, when the child is found dead: name the death and publish a FAULT row."""
         if not self._dead_reason:

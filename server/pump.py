@@ -16,6 +16,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from multiprocessing import connection
 from typing import Any
 
 import numpy as np
@@ -59,6 +60,7 @@ class Pump:
         self._was_alive = True
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._watcher: threading.Thread | None = None
         self._tick_lock = threading.Lock()
 
     @property
@@ -71,11 +73,30 @@ class Pump:
         self._stop.clear()
         self._thread = threading.Thread(target=self._main, name="flexlab-pump", daemon=True)
         self._thread.start()
+        self._watcher = threading.Thread(target=self._watch, name="flexlab-watch", daemon=True)
+        self._watcher.start()
 
     def stop(self) -> None:
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
+        for thread in (self._thread, self._watcher):
+            if thread is not None:
+                thread.join(timeout=2.0)
+
+    def _watch(self) -> None:
+        """Tick the moment the loop's process ends (its sentinel), not at the next pump tick:
+        the FAULT row, the stream's close and the run's record follow within a period or two
+        instead of up to one pump period (20 ms at 50 Hz)."""
+        while not self._stop.is_set():
+            handle = self.loop.sentinel if self.status.alive else None
+            if handle is None:
+                # No process to watch: a loop in this process, or one down until Reset.
+                self._stop.wait(0.05)
+                continue
+            if connection.wait([handle], timeout=0.5):
+                try:
+                    self.tick()
+                except Exception:  # noqa: BLE001 - the watcher must never die
+                    log.exception("pump tick after the loop's death failed")
 
     def _main(self) -> None:
         deadline = time.monotonic()
