@@ -6,7 +6,8 @@ rig, viser scene on, the console's ``/viser`` relay), measured twice in the same
 - idle: nothing connected (the baseline of every ratio);
 - class: N scripted 3D viewers on ``WS /viser`` (each sends a camera message, as a browser
   does, so viser serves it as a client) and M websocket stream clients at full rate, all in
-  separate client processes on the same machine.
+  separate client processes on the same machine, kept off the loop's CPU (they stand in for
+  the students' own computers).
 
 Per phase, while a recorded 10 s run follows a gentle sine (0.2 rad, 0.5 Hz) under joint PD
 (the beam moves, so the scene has frames to send; a stall cannot destabilise it): the loop's
@@ -93,10 +94,19 @@ def viewers(url: str, n: int, start: Any, seconds: float, out: mp.Queue, ready: 
     asyncio.run(main())
 
 
-def _spawn(ctx: Any, target: Any, n: int, per: int, args: tuple) -> list[Any]:
+def _off_the_loop(cpus: set[int], target: Any, *args: Any) -> None:
+    """Run ``target`` on ``cpus`` only: the clients stand in for other machines, so they keep
+    off the CPU the server gave its control loop (as the browser tests' chromium does)."""
+    if cpus:
+        os.sched_setaffinity(0, cpus)
+    target(*args)
+
+
+def _spawn(ctx: Any, target: Any, n: int, per: int, args: tuple, cpus: set[int]) -> list[Any]:
     procs = []
     for first in range(0, n, per):
-        p = ctx.Process(target=target, args=(args[0], min(per, n - first), *args[1:]))
+        p = ctx.Process(target=_off_the_loop,
+                        args=(cpus, target, args[0], min(per, n - first), *args[1:]))  # fmt: skip
         p.start()
         procs.append(p)
     return procs
@@ -125,11 +135,13 @@ def phase(url: str, port: int, pid: int, auth: dict, n_view: int, n_stream: int,
     httpx.post(url + "/api/reset", headers=auth)
     httpx.put(url + "/api/model", json={}, headers=auth, timeout=30).raise_for_status()
     offset = clock_offset(url)
+    loop_cpu = httpx.get(url + "/api/health").json().get("loop_cpu")
+    cpus = set(os.sched_getaffinity(0)) - {loop_cpu} if loop_cpu is not None else set()
     procs = _spawn(ctx, viewers, n_view, VIEWERS_PER_PROCESS,
-                   (f"ws://127.0.0.1:{port}/viser", start, window, out, ready))  # fmt: skip
+                   (f"ws://127.0.0.1:{port}/viser", start, window, out, ready), cpus)  # fmt: skip
     stream_url = f"ws://127.0.0.1:{port}/api/stream"
     procs += _spawn(ctx, stream_clients, n_stream, STREAMS_PER_PROCESS,
-                    (stream_url, start, window, offset, out, ready))  # fmt: skip
+                    (stream_url, start, window, offset, out, ready), cpus)  # fmt: skip
     for _ in range(n_view + n_stream):
         if not ready.acquire(timeout=120):
             raise RuntimeError("clients did not connect")
