@@ -20,6 +20,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
+#: Where tests/conftest.py keeps the background install it started at collection.
+INSTALL_KEY = pytest.StashKey[tuple[Path, "subprocess.Popen[bytes]", Path]]()
 
 
 def _free_port() -> int:
@@ -28,13 +30,43 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _off_the_loop_cpu() -> None:
+    """In the installer's child: the CPUs the control loops leave free, lowest priority."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) >= 2:
+        os.sched_setaffinity(0, cpus[:-1])  # loops are pinned to the last CPU(s)
+    os.nice(19)
+
+
+def start_install(root: Path) -> tuple[Path, subprocess.Popen[bytes], Path]:
+    """Create a venv under ``root`` and ``pip install -e`` the project into it, in the
+    background: (venv, the installer process, its log).
+
+    It takes a minute or two, mostly pip unpacking wheels, so the suite starts it at
+    collection (tests/conftest.py) and it runs beside the other tests, niced and off the
+    control loop's CPU, instead of in front of this module's tests.
+    """
+    venv, log = root / "venv", root / "install.log"
+    script = (
+        f'"{sys.executable}" -m venv "{venv}" && "{venv}/bin/python" -m pip install -q '
+        f'--disable-pip-version-check -e "{ROOT}"'
+    )
+    with open(log, "wb") as out:
+        proc = subprocess.Popen(
+            ["sh", "-c", script], stdout=out, stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL, preexec_fn=_off_the_loop_cpu,
+        )  # fmt: skip
+    return venv, proc, log
+
+
 @pytest.fixture(scope="module")
-def fresh_venv(tmp_path_factory) -> Path:
-    venv = tmp_path_factory.mktemp("newcomer") / "venv"
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
-    python = str(venv / "bin" / "python")
-    pip = [python, "-m", "pip", "install", "-q", "--disable-pip-version-check"]
-    subprocess.run([*pip, "-e", str(ROOT)], check=True, timeout=600)
+def fresh_venv(request: pytest.FixtureRequest, tmp_path_factory) -> Path:
+    started = request.config.stash.get(INSTALL_KEY, None)
+    if started is None:  # this module alone: install now
+        started = start_install(tmp_path_factory.mktemp("newcomer"))
+    venv, proc, log = started
+    code = proc.wait(timeout=900)
+    assert code == 0, log.read_text(errors="replace")[-3000:]
     return venv
 
 
