@@ -43,6 +43,7 @@ __all__ = [
 #: the GIL for at most this long before the loop thread takes it back.
 SWITCH_INTERVAL_S = 2e-4
 _PRIORITY = -10  # nice value of a loop process (needs root or CAP_SYS_NICE; else ignored)
+_RT_PRIORITY = 10  # SCHED_FIFO priority of a pinned loop process (same rule), below the kernel's
 
 
 @dataclass
@@ -164,6 +165,13 @@ def setup_loop_process(cpu: int | None) -> None:
             os.setpriority(os.PRIO_PROCESS, 0, _PRIORITY)
         except OSError:
             pass  # not root: the loop still runs, only less protected
+        try:
+            # Real-time FIFO on its own CPU: a browser's software WebGL beside the server
+            # (root raises its own priority) then cannot stall a cycle. The loop sleeps most
+            # of each period, and the kernel keeps 5 % of the CPU for others regardless.
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(_RT_PRIORITY))
+        except (OSError, AttributeError):
+            pass  # not permitted (no root / CAP_SYS_NICE, or a container without RT)
     sys.setswitchinterval(SWITCH_INTERVAL_S)
 
 

@@ -183,6 +183,12 @@ export class LeasePanel {
   async release() {
     const { api, explain, bus } = this.ctx;
     bus.emit("queue-leaving");
+    // No heartbeat may leave after the release: it would be refused (403) once the rig is
+    // handed back. A failed release restarts it with the queue's next answer.
+    if (this.heartbeatTimer) {
+      clearInterval(this.heartbeatTimer);
+      this.heartbeatTimer = null;
+    }
     try {
       await api.delete("/api/lease");
     } catch (err) {
