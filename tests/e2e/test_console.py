@@ -950,3 +950,35 @@ def test_the_controller_panel_shows_the_loops_margins(
     finally:
         api.put("/api/controller", json={"name": "joint_pd", "gains": {}}, headers=lecturer)
         tab.close()
+
+
+@pytest.mark.parametrize(("path", "rendered"), [("/docs", ".swagger-ui .opblock"),
+                                                ("/redoc", "[data-section-id]")])  # fmt: skip
+def test_the_api_docs_render_with_no_network(
+    browser: Browser, server: Server, path: str, rendered: str
+) -> None:
+    """Issue 14: /docs and /redoc work offline. Every request that leaves the server's origin
+    is refused here, and the pages must still render their operations."""
+    context = browser.new_context(viewport=VIEWPORT)
+    origin = server.url
+    elsewhere: list[str] = []
+
+    def only_the_server(route: Any) -> None:
+        if route.request.url.startswith(origin):
+            route.continue_()
+        else:
+            elsewhere.append(route.request.url)
+            route.abort()
+
+    context.route("**/*", only_the_server)
+    try:
+        page = context.new_page()
+        page.goto(origin + path)
+        page.wait_for_selector(rendered, timeout=30_000)
+        assert page.locator(rendered).count() >= 10  # the operations, not an empty shell
+        # Redoc's script draws its "API docs by Redocly" badge with a logo from its CDN:
+        # offline the badge has no image, and nothing else is missing.
+        badge = "https://cdn.redoc.ly/redoc/logo-mini.svg"
+        assert [u for u in elsewhere if u != badge] == [], elsewhere
+    finally:
+        context.close()
