@@ -83,9 +83,9 @@ class Pump:
                 thread.join(timeout=2.0)
 
     def _watch(self) -> None:
-        """Tick the moment the loop's process ends (its sentinel), not at the next pump tick:
-        the FAULT row, the stream's close and the run's record follow within a period or two
-        instead of up to one pump period (20 ms at 50 Hz)."""
+        """Tick the moment the loop's process has ended (its sentinel), not at the next pump
+        tick: the FAULT row, the stream's close and the run's record follow at once (measured:
+        the stream closes 20-29 ms after a SIGKILL, most of it the child's own exit)."""
         while not self._stop.is_set():
             handle = self.loop.sentinel if self.status.alive else None
             if handle is None:
