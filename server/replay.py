@@ -31,6 +31,7 @@ import numpy as np
 import numpy.typing as npt
 
 from .run_data import RunData, column_store, open_run, run_dir
+from .viz.scene import LIVE
 
 __all__ = ["ReplayClock", "ReplayService", "RunFrames", "SPEED_MIN", "SPEED_MAX"]
 
@@ -278,21 +279,19 @@ class ReplayService:
 
     def view_live(self, tag: str) -> None:
         """This viewer sees the live rig, even while the lecturer shows a replay."""
-        from .viz.scene import LIVE
-
-        with self._lock:
-            self._views.pop(tag, None)
-            self._drawn.pop(tag, None)
-        if self.scene is not None:
-            self.scene.show_view(tag, LIVE)
+        self._end_view(tag, LIVE)
 
     def clear_view(self, tag: str) -> None:
         """This viewer follows the shared scene again (live, or the lecturer's replay)."""
+        self._end_view(tag, None)
+
+    def _end_view(self, tag: str, show: Any) -> None:
+        """Drop this viewer's own replay; its 3D view then shows ``show`` (LIVE or None)."""
         with self._lock:
             self._views.pop(tag, None)
             self._drawn.pop(tag, None)
         if self.scene is not None:
-            self.scene.show_view(tag, None)
+            self.scene.show_view(tag, show)
 
     # --- drawing ---------------------------------------------------------------------------
     def draw_now(self) -> None:

@@ -56,9 +56,10 @@ def decode_viser_frame(data: bytes) -> list[dict]:
 class Viewer:
     """A scripted browser tab on ``WS /viser``: reads viser's messages, sends GUI updates."""
 
-    def __init__(self, base: str) -> None:
+    def __init__(self, base: str, view: str | None = None) -> None:
+        """``view``: the page's view tag (``/viser?view=<tag>``), as a console page sends it."""
         self.ws = websockets.sync.client.connect(
-            f"{base}/viser",
+            f"{base}/viser" + (f"?view={view}" if view else ""),
             subprotocols=[websockets.Subprotocol(VISER_PROTOCOL)],
             max_size=None,
             compression=None,

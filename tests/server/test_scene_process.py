@@ -21,16 +21,14 @@ from typing import Any
 
 import httpx
 import pytest
-import websockets
-import websockets.sync.client
 
 from server.config import Settings
 from server.lab import Lab
 from server.viz import BeamScene
 from tests.server.recorded_runs import RunSpec, write_runs
-from tests.server.server_harness import LiveServer, start_server, wait_run_closed
-from tests.server.test_replay_api import csv_rows, row_at, wait_for
-from tests.viz_viewers import CAMERA_HELLO, VISER_PROTOCOL, Viewer, decode_viser_frame
+from tests.server.server_harness import LiveServer, start_server, wait_for, wait_run_closed
+from tests.server.test_replay_api import csv_rows, row_at
+from tests.viz_viewers import Viewer, decode_viser_frame
 
 TAG = "fedcba9876543210fedcba9876543210"  # the page's view tag (32 hex digits, like the console)
 
@@ -48,21 +46,6 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[LiveServe
             yield server, client
     finally:
         assert server.stop() == 0, server.tail()
-
-
-class TaggedViewer(Viewer):
-    """A scripted console page: its 3D view's websocket names the page's view tag."""
-
-    def __init__(self, base: str, tag: str) -> None:
-        self.ws = websockets.sync.client.connect(
-            f"{base}/viser?view={tag}",
-            subprotocols=[websockets.Subprotocol(VISER_PROTOCOL)],
-            max_size=None,
-            compression=None,
-            open_timeout=10,
-        )
-        self.seen: list[dict] = []
-        self.ws.send(CAMERA_HELLO)
 
 
 def ws_base(server: LiveServer) -> str:
@@ -197,7 +180,7 @@ def test_a_viewers_own_replay_is_drawn_by_the_child(
     want = row_at(names, rows, 1.2)
     t_rel = want["t"] - rows[0][names.index("t")]
     assert abs(want["hub_angle"]) > 0.05  # so the live rig (near 0.3 rad or 0) tells apart
-    viewer = TaggedViewer(ws_base(server), TAG)
+    viewer = Viewer(ws_base(server), view=TAG)
     try:
         viewer.wait_for(lambda m: m.get("name") == "/hub")
         # The child knows the tag once viser made the connection a client.

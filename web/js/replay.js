@@ -261,9 +261,8 @@ export class ReplayPanel {
     window.scrollTo({ top: Math.max(0, top) });
   }
 
-  backToLive() {
-    const run = this.run;
-    if (!run) return;
+  /** Forget the run being replayed (its windows, its bar) and give the charts back to live. */
+  leaveRun() {
     this.autoplay = false;
     this.generation += 1;
     this.run = null;
@@ -271,6 +270,12 @@ export class ReplayPanel {
     document.body.classList.remove("replaying");
     this.chunks.clear();
     this.block = null;
+  }
+
+  backToLive() {
+    const run = this.run;
+    if (!run) return;
+    this.leaveRun();
     this.source.setBlock([], new Map(), 0);
     this.ctx.bus.emit("replay-view", { source: null });
     if (run.mode === "shared") {
@@ -346,13 +351,7 @@ export class ReplayPanel {
   }
 
   endShared() {
-    this.autoplay = false;
-    this.generation += 1;
-    this.run = null;
-    this.bar.hidden = true;
-    document.body.classList.remove("replaying");
-    this.chunks.clear();
-    this.block = null;
+    this.leaveRun();
     this.ctx.bus.emit("replay-view", { source: null });
   }
 
