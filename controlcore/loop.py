@@ -101,6 +101,7 @@ class ControlLoop:
         reference: dict[str, Any] | None = None,
         estop_flag: Any = None,
         max_stall_s: float | None = None,
+        lifeline: Any = None,
     ) -> None:
         if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 20_000.0):
             raise ValueError(f"rate_hz must be in [1, 20000], got {rate_hz}")
@@ -109,6 +110,10 @@ class ControlLoop:
         self.virtual_time = virtual_time
         self.spin_s = float(spin_s)
         self._estop_flag = estop_flag
+        # Held by the real-time thread for its whole life (controlcore.lifeline): a waiter in
+        # another process learns of the thread's death within microseconds.
+        self._lifeline = lifeline
+        self._held = threading.Event()
         self.backend = backend
         if backend.state is BackendState.UNCONFIGURED:
             backend.configure()
@@ -474,10 +479,15 @@ class ControlLoop:
         """Shared-memory name of the timing statistics (``shared_ring=True``), else None."""
         return self._stats.ring.shm_name
 
-    @property
-    def sentinel(self) -> None:
-        """No child process to watch (``LoopProcess.sentinel`` has one)."""
-        return None
+    def wait_until_ended(self, timeout_s: float) -> bool:
+        """Block up to ``timeout_s``; True once the real-time thread has ended (a crash, or
+        shutdown). A virtual-time loop has no thread: this just waits."""
+        thread = self._thread
+        if thread is None:
+            self._stop_flag.wait(timeout_s)
+            return False
+        thread.join(timeout_s)
+        return not thread.is_alive()
 
     @property
     def alive(self) -> bool:
@@ -696,13 +706,19 @@ class ControlLoop:
         if self._thread is not None and self._thread.is_alive():
             return
         self._stop_flag.clear()
+        self._held.clear()
         self._thread = threading.Thread(target=self._thread_main, name="flexlab-loop", daemon=True)
         self._thread.start()
+        if self._lifeline is not None:
+            self._held.wait(1.0)  # the thread's first act (bounded: it never blocks long)
 
     def _thread_main(self) -> None:
         clock = time.monotonic
         period = self.dt
         spin = self.spin_s
+        if self._lifeline is not None:
+            self._lifeline.hold()
+            self._held.set()
         t0 = clock()
         next_deadline = t0 + period
         try:

@@ -89,10 +89,9 @@ class LoopHandle(Protocol):
     @property
     def alive(self) -> bool: ...
 
-    @property
-    def sentinel(self) -> int | None:
-        """Ready (for ``multiprocessing.connection.wait``) when the loop's process ends; None
-        when the loop runs in this process."""
+    def wait_until_ended(self, timeout_s: float) -> bool:
+        """Block up to ``timeout_s``; True once the loop has ended (its thread died, or its
+        process), so a watcher learns of a death the moment it happens, without polling."""
         ...
 
     def set_controller(self, name: str, gains: dict[str, Any] | None = None) -> dict[str, Any]: ...

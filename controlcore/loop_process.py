@@ -28,13 +28,14 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from multiprocessing import shared_memory
+from multiprocessing import connection, shared_memory
 from typing import Any
 
 from . import realtime
 from .backend import Backend
 from .controllers.base import Controller
 from .homing import describe, wait_for_end
+from .lifeline import Lifeline
 from .loop import ControlLoop
 from .loop_commands import (
     ControllerDesigns,
@@ -59,6 +60,7 @@ _CHILD_METHODS = frozenset(
     {"install_controller", "install_reference", "run", "stop", "estop", "reset", "status", "home"}
 )
 _MODEL_TOKEN = "design-model"
+_THREAD_ENDED = 1 << 16  # not an exit code: the loop thread ended, its process had not
 
 
 class _Pickler(pickle.Pickler):
@@ -106,19 +108,26 @@ def _ready_info(loop: ControlLoop) -> dict[str, Any]:
 
 
 def _child_main(
-    conn, backend_factory, loop_kwargs: dict[str, Any], cpu: int | None, estop_flag: Any
+    conn,
+    backend_factory,
+    loop_kwargs: dict[str, Any],
+    cpu: int | None,
+    estop_flag: Any,
+    lifeline: Lifeline,
 ) -> None:
     """The loop process: build backend + loop, then serve commands until told to stop."""
     realtime.setup_loop_process(cpu)
     try:
         backend = backend_factory()
-        loop = ControlLoop(backend, shared_ring=True, estop_flag=estop_flag, **loop_kwargs)
+        loop = ControlLoop(
+            backend, shared_ring=True, estop_flag=estop_flag, lifeline=lifeline, **loop_kwargs
+        )
     except Exception as exc:  # noqa: BLE001 - reported to the parent
         conn.send(("fatal", f"{type(exc).__name__}: {exc}"))
         return
-    conn.send(("ready", _ready_info(loop)))
     realtime.freeze_heap()
-    loop.start()
+    loop.start()  # returns once its thread holds the lifeline: "ready" includes it
+    conn.send(("ready", _ready_info(loop)))
     try:
         while True:
             try:
@@ -162,6 +171,8 @@ def _serve(loop: ControlLoop, method: str, args: tuple, kwargs: dict[str, Any]) 
 def _death_reason(exitcode: int | None) -> str:
     if exitcode is None:
         return "the control loop process is not running"
+    if exitcode == _THREAD_ENDED:
+        return "the control loop's thread ended (its process was killed)"
     if exitcode < 0:
         try:
             name = signal.Signals(-exitcode).name
@@ -169,6 +180,27 @@ def _death_reason(exitcode: int | None) -> str:
             name = f"signal {-exitcode}"
         return f"the control loop process died ({name})"
     return f"the control loop process exited (code {exitcode})"
+
+
+def _exit_status(pid: int) -> int | None:
+    """How a process that is still being torn down ends, as ``Process.exitcode`` will say
+    (-signal, or the exit code), read from /proc/<pid>/stat: its exit status (field 52, set
+    as its main thread begins to exit) or, before that, a fatal signal still pending for
+    that thread (field 31). ``_THREAD_ENDED`` if it is not exiting; None if unknown."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()
+        status, pending = int(fields[52 - 3]), int(fields[31 - 3])
+    except (OSError, IndexError, ValueError):
+        return None
+    if status & 0x7F:
+        return -(status & 0x7F)
+    if status:
+        return status >> 8
+    for sig in (signal.SIGKILL, signal.SIGTERM, signal.SIGSEGV, signal.SIGABRT, signal.SIGBUS):
+        if pending >> (sig - 1) & 1:
+            return -int(sig)
+    return _THREAD_ENDED
 
 
 class LoopProcess:
@@ -218,6 +250,10 @@ class LoopProcess:
         self._request = 0
         # E-stop bypasses the pipe: the child's loop checks this flag at every cycle start.
         self._estop_flag = _CTX.Value("i", 0, lock=False)
+        self._lifeline: Lifeline | None = None
+        self._lost_at: float | None = None  # [s, monotonic] when the lifeline broke
+        self._lost_exit: int | None = None  # how the child was ending at that moment
+        self._stopping = False
         self._claim = realtime.claim_cpu() if isolate_cpu else realtime.CpuClaim(None, "off")
         self._undo_pin: Callable[[], None] = lambda: None
         self._spawn()
@@ -227,9 +263,10 @@ class LoopProcess:
     # --- child management ----------------------------------------------------------------
     def _spawn(self) -> None:
         parent, child = _CTX.Pipe()
+        lifeline = Lifeline(_CTX)  # a new one per child: a broken lifeline stays broken
         proc = _CTX.Process(
             target=_child_main,
-            args=(child, self._factory, self._kwargs, self._claim.cpu, self._estop_flag),
+            args=(child, self._factory, self._kwargs, self._claim.cpu, self._estop_flag, lifeline),
             name="flexlab-loop",
             daemon=True,
         )
@@ -244,6 +281,7 @@ class LoopProcess:
             proc.join(1.0)
             raise RuntimeError(f"the control loop process failed to start: {info}")
         self._proc, self._conn = proc, parent
+        self._lifeline, self._lost_at = lifeline, None
         old = self.ring
         self.schema = SampleSchema(info["n_gauges"], info["n_modal"])
         self.ring = SampleRing.attach(info["shm_name"], info["capacity"], self.schema.width)
@@ -279,23 +317,41 @@ class LoopProcess:
 
     @property
     def alive(self) -> bool:
-        return self._proc is not None and self._proc.is_alive()
+        return self._lost_at is None and self._proc is not None and self._proc.is_alive()
 
     @property
     def pid(self) -> int | None:
         return self._proc.pid if self._proc is not None else None
 
-    @property
-    def sentinel(self) -> int | None:
-        """A handle ``multiprocessing.connection.wait`` reports ready the moment the child
-        ends (None before it starts): a watcher notices a death at once, with no polling."""
-        return self._proc.sentinel if self._proc is not None else None
+    def wait_until_ended(self, timeout_s: float) -> bool:
+        """Block up to ``timeout_s``; True once the loop has ended.
+
+        Waits on the child's lifeline (``controlcore.lifeline``), which breaks as the loop
+        thread dies, microseconds after a SIGKILL; where that is not available, on the
+        process's sentinel, which is ready only once the kernel has torn the child down.
+        The loop then counts as down (``alive`` False) from this moment.
+        """
+        proc, lifeline = self._proc, self._lifeline
+        if proc is None or self._lost_at is not None:
+            time.sleep(timeout_s)
+            return False
+        if lifeline is not None and lifeline.usable:
+            # (a child that died before its thread held the lifeline: the sentinel tells)
+            ended = lifeline.wait(timeout_s) or not proc.is_alive()
+        else:
+            ended = bool(connection.wait([proc.sentinel], timeout_s))
+        if not ended or self._stopping or proc is not self._proc:
+            return False
+        self._lost_at = time.monotonic()
+        self._lost_exit = _exit_status(proc.pid) if proc.exitcode is None else proc.exitcode
+        if self._lost_exit == _THREAD_ENDED:
+            proc.kill()  # its loop thread is gone: nothing in it drives the rig any more
+        return True
 
     def _note_death(self) -> str:
         """Once, when the child is found dead: name the death and publish a FAULT row."""
         if not self._dead_reason:
-            exitcode = self._proc.exitcode if self._proc is not None else None
-            self._dead_reason = _death_reason(exitcode)
+            self._dead_reason = self._name_death()
             self._unlink_child_memory()
             ring = self.ring
             latest = ring.latest() if ring is not None else None
@@ -307,6 +363,19 @@ class LoopProcess:
                 latest[ix["mode"]] = int(Mode.FAULT)
                 ring.append(latest)
         return self._dead_reason
+
+    def _name_death(self) -> str:
+        """The death's cause, and how long after the newest sample it was noticed."""
+        proc = self._proc
+        if self._lost_at is not None:  # noticed by the lifeline, maybe before the exit ended
+            exitcode = self._lost_exit
+        else:
+            exitcode = proc.exitcode if proc is not None else None
+        reason = _death_reason(exitcode)
+        last = self._stats.latest_start() if self._stats is not None else None
+        if self._lost_at is not None and last is not None:
+            reason += f"; noticed {1e3 * (self._lost_at - last):.1f} ms after its last cycle"
+        return reason
 
     def _unlink_child_memory(self) -> None:
         """Unlink the dead child's ring and statistics segments (it cannot any more).
@@ -428,6 +497,8 @@ class LoopProcess:
         ``rig=True``: a simulated rig is also rebuilt at rest at θ = 0 (see ControlLoop)."""
         if self.alive:
             return self._call("reset", rig, timeout_s=30.0 if rig else 5.0)
+        if self._proc is not None:
+            self._proc.join(2.0)  # a child noticed dying early may still be exiting
         self._kwargs.update(self._live)
         self._spawn()
         return {"mode": "IDLE", "restarted": True, "rig_reset": rig}
@@ -519,6 +590,7 @@ class LoopProcess:
         """Stop the child (it writes the safe command and closes the backend)."""
         if self._proc is None:
             return
+        self._stopping = True  # its loop thread's end is not a death
         try:
             if self._proc.is_alive():
                 self._call("shutdown", timeout_s=5.0)

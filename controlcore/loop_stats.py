@@ -56,6 +56,11 @@ class LoopStats:
         row = self.ring.latest()
         return -1 if row is None else int(row[4])
 
+    def latest_start(self) -> float | None:
+        """Start of the newest cycle [s, monotonic clock, shared by every process]."""
+        row = self.ring.latest()
+        return None if row is None else float(row[5])
+
     def summary(self, rate_hz: float) -> dict[str, float]:
         rows, cycles = self.ring.read_since(self.ring.seq - _STATS_WINDOW)
         out: dict[str, float] = {

@@ -19,6 +19,7 @@ from __future__ import annotations
 import importlib.metadata
 import json
 import logging
+import math
 import sys
 import threading
 import time
@@ -61,6 +62,7 @@ except importlib.metadata.PackageNotFoundError:  # pragma: no cover - running fr
 #: (~0.15 ms here) while leaving the core to others most of the period. Spinning the whole
 #: period made the loop worse on a busy 2-core machine (the scheduler penalises a CPU hog).
 _PROCESS_SPIN_S = 3e-4
+_SCENE_RETRY_S = 5.0  # [s] between attempts to restart a dead 3D view process
 
 
 class Lab:
@@ -107,6 +109,7 @@ class Lab:
         self.scene: viz.SceneView | None = None
         self._scene_ring: Any = None  # the ring a scene process reads (None: in-process)
         self._scene_ring_lock = threading.Lock()
+        self._scene_revived_at = -math.inf  # [s, monotonic] the last restart of its process
         self.pump = Pump(
             self.status,
             self.stream,
@@ -204,14 +207,39 @@ class Lab:
 
     def _follow_ring(self, _row: np.ndarray | None = None) -> None:
         """Point a scene process at the loop's ring when the loop was rebuilt (a restarted
-        loop process has a new ring); called by the pump with each shown row and by reset."""
+        loop process has a new ring), and start a new one if it died; called by the pump
+        with each shown row and by reset."""
+        if not isinstance(self.scene, viz.SceneProcess):
+            return
+        if not self.scene.alive:
+            self._revive_scene(self.scene)
+            return
         ring = self.loop.ring
-        if ring is self._scene_ring or not isinstance(self.scene, viz.SceneProcess):
+        if ring is self._scene_ring:
             return
         with self._scene_ring_lock:
             if ring is not self._scene_ring:
                 self.scene.feed_from(viz.RingRef.of(ring))
                 self._scene_ring = ring
+
+    def _revive_scene(self, scene: viz.SceneProcess) -> None:
+        """A dead scene process is replaced in a thread of its own (starting one takes a
+        second or two; the pump must not wait), at most once per ``_SCENE_RETRY_S``."""
+        now = time.monotonic()
+        if self._closed or now - self._scene_revived_at < _SCENE_RETRY_S:
+            return
+        self._scene_revived_at = now
+
+        def revive() -> None:
+            log.error("the 3D view's process died (code %s); starting a new one", scene.exitcode)
+            try:
+                with children_ignore_sigint():
+                    if scene.revive():
+                        log.info("the 3D view runs again (pid %s)", scene.pid)
+            except Exception:  # noqa: BLE001 - tried again after _SCENE_RETRY_S
+                log.exception("restarting the 3D view's process failed")
+
+        threading.Thread(target=revive, name="flexlab-scene-revive", daemon=True).start()
 
     def close(self) -> None:
         """Stop everything; the loop writes the safe command and deactivates the backend."""
@@ -436,6 +464,10 @@ class Lab:
                     self.loop.replace_backend(self.rig.factory())
             self.loop.reset()  # a dead loop respawns with a fresh rig anyway
         self.status.changed()
+        try:  # the stream reopens now, not at the pump's next tick: a client may connect first
+            self.pump.tick()
+        except Exception:  # noqa: BLE001 - the pump's own tick tries again
+            log.exception("the pump's tick after a reset failed")
         try:
             self._follow_ring()
         except Exception:  # noqa: BLE001 - the view is optional

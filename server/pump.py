@@ -16,7 +16,6 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from multiprocessing import connection
 from typing import Any
 
 import numpy as np
@@ -83,16 +82,13 @@ class Pump:
                 thread.join(timeout=2.0)
 
     def _watch(self) -> None:
-        """Tick the moment the loop's process has ended (its sentinel), not at the next pump
-        tick: the FAULT row, the stream's close and the run's record follow at once (measured:
-        the stream closes 20-29 ms after a SIGKILL, most of it the child's own exit)."""
+        """Tick the moment the loop ends (``LoopHandle.wait_until_ended``), not at the next
+        pump tick: the FAULT row, the stream's close and the run's record follow at once."""
         while not self._stop.is_set():
-            handle = self.loop.sentinel if self.status.alive else None
-            if handle is None:
-                # No process to watch: a loop in this process, or one down until Reset.
-                self._stop.wait(0.05)
+            if not self.status.alive:
+                self._stop.wait(0.05)  # down until Reset
                 continue
-            if connection.wait([handle], timeout=0.5):
+            if self.loop.wait_until_ended(0.5):
                 try:
                     self.tick()
                 except Exception:  # noqa: BLE001 - the watcher must never die
@@ -146,11 +142,15 @@ class Pump:
                 if rows.shape[0]:
                     self.stream.publish(rows, first)
                     self._show(rows[-1])
+            if not alive:  # the clients first (the FAULT row is on its way), then the run
+                reason = self.status.get()["reason"]
+                log.error("the control loop is down: %s", reason)
+                self.stream.close_all_threadsafe(1011, f"control loop down: {reason}"[:120])
             if self.recording.recorder.active_id is not None:
                 with self.recording.lock:
                     self.recording.step(ring, final)
             if not alive:
-                self._loop_went_down()
+                self._close_run(reason)
             self._was_alive = alive
 
     def drain(self, timeout_s: float = 0.2) -> None:
@@ -164,10 +164,7 @@ class Pump:
             time.sleep(0.001)
         self.recording.step(self.loop.ring, self.final_seq())
 
-    def _loop_went_down(self) -> None:
-        reason = self.status.get()["reason"]
-        log.error("the control loop is down: %s", reason)
-        self.stream.close_all_threadsafe(1011, f"control loop down: {reason}"[:120])
+    def _close_run(self, reason: str) -> None:
         with self.recording.lock:  # a run the FAULT row did not end (rows lost meanwhile)
             if self.recording.recorder.active_id is not None:
                 self.recording.close(None, reason, faulted=True)

@@ -189,28 +189,53 @@ class SceneProcess:
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         self._lock = threading.Lock()  # one request on the pipe at a time
+        # What a new child is started with: kept up to date by set_model and feed_from.
+        self._model_spec = _model_spec(model)
+        self._ring = ring
+        self._fixed = (columns, host, port, max_fps, rate_hz)
+        self._timeout_s = start_timeout_s
+        self.restarts = 0
+        self._closed = False
+        self._spawn()
+
+    def _spawn(self) -> None:
         ctx = mp.get_context("spawn")  # never fork a server full of threads
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(
+        conn, child = ctx.Pipe()
+        columns, host, port, max_fps, rate_hz = self._fixed
+        proc = ctx.Process(
             target=_scene_main,
-            args=(child, _model_spec(model), ring, columns, host, port, max_fps, rate_hz),
+            args=(child, self._model_spec, self._ring, columns, host, port, max_fps, rate_hz),
             name="flexlab-scene",
             daemon=True,
         )
-        self._proc.start()
+        proc.start()
         child.close()
-        if not self._conn.poll(start_timeout_s):
-            self._proc.kill()
-            raise RuntimeError(f"the scene process did not start within {start_timeout_s} s")
+        if not conn.poll(self._timeout_s):
+            proc.kill()
+            raise RuntimeError(f"the scene process did not start within {self._timeout_s} s")
         try:
-            _, self._port = self._conn.recv()
+            _, self._port = conn.recv()
         except EOFError:  # it died starting (its traceback went to stderr)
-            self._proc.join(timeout=5.0)
-            self._conn.close()
+            proc.join(timeout=5.0)
+            conn.close()
             raise RuntimeError(
-                f"the scene process exited while starting (code {self._proc.exitcode})"
+                f"the scene process exited while starting (code {proc.exitcode})"
             ) from None
-        self._closed = False
+        self._proc, self._conn = proc, conn
+
+    def revive(self) -> bool:
+        """Start a new child if this one died (with the model and ring last given); True if
+        one was started. Viewers' viser clients reconnect through the relay by themselves;
+        a replay shown in the old child is not carried over (that viewer shows live until its
+        page next moves the replay)."""
+        with self._lock:
+            if self._closed or self._proc.is_alive():
+                return False
+            self._proc.join(timeout=1.0)
+            self._conn.close()
+            self._spawn()
+            self.restarts += 1
+            return True
 
     @property
     def port(self) -> int:
@@ -231,6 +256,11 @@ class SceneProcess:
     def pid(self) -> int | None:
         """The child's process id (the process drawing the scene)."""
         return self._proc.pid
+
+    @property
+    def exitcode(self) -> int | None:
+        """How the current child ended (-signal or its code); None while it runs."""
+        return self._proc.exitcode
 
     def _ask(self, op: Op, arg: Any = None, timeout_s: float = 10.0) -> Any:
         with self._lock:
@@ -256,10 +286,12 @@ class SceneProcess:
 
     def set_model(self, model: FlexLinkModel) -> None:
         """Draw another model's mode shapes, section and gauges."""
-        self._ask("set_model", _model_spec(model))
+        self._model_spec = _model_spec(model)
+        self._ask("set_model", self._model_spec)
 
     def feed_from(self, ring: RingRef) -> None:
         """Read another ring (the loop was rebuilt); the columns stay."""
+        self._ring = ring
         self._ask("ring", ring)
 
     # --- replay (server.replay drives these; see BeamScene) -----------------------------

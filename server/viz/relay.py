@@ -189,12 +189,14 @@ def _scene_or_503(app: Any) -> SceneView:
 @router.get("/api/viz", summary="State of the 3D view")
 def read_viz_state(request: Request) -> dict[str, Any]:
     """What the 3D view draws now: hub and reference angles [rad], tip position [m], frame rate,
-    viewers, the relay's cap, and ``scene_pid``: the process drawing it (the server's own, or
-    its scene process with ``FLEXLAB_SCENE_PROCESS``)."""
+    viewers, the relay's cap, ``scene_pid``: the process drawing it (the server's own, or
+    its scene process with ``FLEXLAB_SCENE_PROCESS``), and ``scene_restarts``: how many
+    times that process died and was replaced."""
     scene = _scene_or_503(request.app)
     out = scene.snapshot().to_dict()
     out["port"] = scene.port
     out["scene_pid"] = scene.pid if isinstance(scene, SceneProcess) else os.getpid()
+    out["scene_restarts"] = scene.restarts if isinstance(scene, SceneProcess) else 0
     out["relay"] = relay_limit_of(request.app).to_dict()
     return out
 

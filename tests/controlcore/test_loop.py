@@ -526,6 +526,69 @@ def test_a_dead_process_keeps_the_status_shape_and_reset_restores_what_was_live(
         proc.shutdown()
 
 
+class CrashingRig(SimRig):
+    """The real-time sim rig whose read raises ``SystemExit`` at read ``at``: an escape no
+    cycle catches, so the loop thread ends while its process lives on."""
+
+    def __init__(self, *, at: int) -> None:
+        super().__init__(clock="realtime")
+        self.at, self.reads = at, 0
+
+    def _do_read(self) -> Reading:
+        self.reads += 1
+        if self.reads == self.at:
+            raise SystemExit("the loop thread's end")
+        return super()._do_read()
+
+
+def test_a_killed_loop_process_is_noticed_through_its_lifeline() -> None:
+    import os
+    import signal
+
+    proc = LoopProcess(
+        functools.partial(SimRig, clock="realtime"), rate_hz=1000.0, spin_s=0.0, limits=LENIENT
+    )
+    try:
+        if not proc._lifeline.usable:
+            pytest.skip("no robust pthread mutexes here: the sentinel is used")
+        assert proc.wait_until_ended(0.1) is False  # a live loop
+        os.kill(proc.pid, signal.SIGKILL)
+        assert proc.wait_until_ended(10.0) is True
+        assert not proc.alive  # counted down from this moment, reaped or not
+        st = proc.status()
+        assert st.mode == "FAULT" and "SIGKILL" in st.reason, st.reason
+        assert "ms after its last cycle" in st.reason
+        last = proc.ring.latest()
+        assert last[proc.schema.index["mode"]] == Mode.FAULT
+        assert last[proc.schema.index["torque"]] == 0.0
+        assert proc.reset()["restarted"] is True and proc.status().alive
+    finally:
+        proc.shutdown()
+
+
+def test_a_loop_thread_that_ends_in_a_live_process_is_noticed_and_the_process_killed() -> None:
+    proc = LoopProcess(functools.partial(CrashingRig, at=500), rate_hz=1000.0, limits=LENIENT)
+    try:
+        if not proc._lifeline.usable:
+            pytest.skip("no robust pthread mutexes here: the sentinel is used")
+        child = proc._proc
+        assert proc.wait_until_ended(20.0) is True
+        st = proc.status()
+        assert not st.alive and st.mode == "FAULT"
+        assert "thread ended" in st.reason, st.reason
+        child.join(10.0)
+        assert child.exitcode == -signal_number("SIGKILL")  # made safe: the parent killed it
+        assert proc.reset()["restarted"] is True and proc.status().alive
+    finally:
+        proc.shutdown()
+
+
+def signal_number(name: str) -> int:
+    import signal
+
+    return int(getattr(signal, name))
+
+
 def test_process_validates_and_designs_in_the_parent() -> None:
     """A bad gain is refused without the child (stopped here), a design ships to it, and a
     status of a child that does not answer says so instead of raising."""

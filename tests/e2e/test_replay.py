@@ -38,6 +38,7 @@ LECTURER = {"Authorization": f"Bearer {LECTURER_TOKEN}"}
 
 # --- the runs, and what their files say ---------------------------------------------------
 
+
 def _loop_t(api: httpx.Client) -> float:
     return float(api.get("/api/state").json()["sample"]["t"])
 

@@ -67,7 +67,6 @@ def error_field(r: httpx.Response) -> str | None:
     return body.get("field") if isinstance(body, dict) else None
 
 
-
 def test_no_replay_at_start(served: tuple[httpx.Client, Path]) -> None:
     client, _ = served
     r = client.get("/api/replay")

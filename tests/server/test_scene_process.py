@@ -286,6 +286,46 @@ def test_after_a_loop_restart_the_child_reads_the_new_ring(
     assert client.get("/api/viz").json()["scene_pid"] == scene_pid  # the same child
 
 
+def test_a_dead_scene_process_is_replaced_and_viewers_see_the_beam_again(
+    served: tuple[LiveServer, httpx.Client],
+) -> None:
+    server, client = served
+    before = client.get("/api/viz").json()
+    os.kill(before["scene_pid"], signal.SIGKILL)
+    after = wait_for(
+        lambda: (
+            (v := client.get("/api/viz"))
+            and v.status_code == 200
+            and v.json()["scene_pid"] != before["scene_pid"]
+            and v.json()
+        ),
+        30,
+        "a new scene process",
+    )
+    assert after["scene_restarts"] == before["scene_restarts"] + 1
+    assert parent_pid(after["scene_pid"]) == server.proc.pid
+    assert listening_socket_inodes(after["port"]) & socket_inodes(after["scene_pid"])
+    # The control loop did not notice: the same loop, alive, never faulted by it.
+    assert client.get("/api/health").json()["loop_alive"] is True
+    # A viewer (a page's viser client reconnecting) gets the scene from the new child, and
+    # it follows the loop: a step from wherever the last test left the hub.
+    viewer = Viewer(ws_base(server))
+    try:
+        viewer.wait_for(lambda m: m.get("name") == "/hub")
+        start = client.get("/api/viz").json()["hub_angle"]
+        target = 0.0 if start > 0.15 else 0.3
+        assert client.put("/api/reference", json={"kind": "step", "amplitude": target}).is_success
+        run_id = client.post("/api/run", json={"duration_s": 1.5, "home": False}).json()["run_id"]
+        wait_for(
+            lambda: abs(client.get("/api/viz").json()["hub_angle"] - start) > 0.05,
+            15,
+            "the new child's hub moving",
+        )
+        wait_run_closed(client, run_id)
+    finally:
+        viewer.close()
+
+
 def test_with_a_loop_thread_the_scene_falls_back_to_the_servers_process(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:

@@ -33,9 +33,7 @@ def lock_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def servers(
-    tmp_path_factory: pytest.TempPathFactory, lock_dir: Path
-) -> Iterator[list[LiveServer]]:
+def servers(tmp_path_factory: pytest.TempPathFactory, lock_dir: Path) -> Iterator[list[LiveServer]]:
     started = [_start(tmp_path_factory.mktemp(f"server{i}"), lock_dir) for i in range(2)]
     yield started
     for live in started:
