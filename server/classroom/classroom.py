@@ -11,7 +11,10 @@ import asyncio
 import logging
 from typing import Any
 
+from controlcore.loop_commands import LoopCommandError
+
 from ..db import default_url, make_engine, migrate
+from ..errors import LabError
 from .queue import Action, ClassQueue
 from .settings import ClassSettings
 from .sql_store import GuardedStore, SqlStore
@@ -70,16 +73,17 @@ class Classroom:
         except Exception:  # noqa: BLE001 - the run may have ended by itself meanwhile
             log.exception("stopping the run at the end of a slot failed")
         home = getattr(lab, "home", None)
+        homed = False
         if action.home and callable(home):
             try:
                 home()
+                homed = True
+            except (LabError, LoopCommandError) as exc:  # e-stopped, faulted, loop down
+                # a refusal, not a bug: the rig stays stopped and latched for the next person
+                log.warning("slot ended (%s): the rig was not homed: %s", action.reason, exc)
             except Exception:  # noqa: BLE001 - a rig that cannot home stays stopped
                 log.exception("homing the rig at the end of a slot failed")
-        log.info(
-            "slot ended (%s): rig stopped%s",
-            action.reason,
-            " and homed" if action.home and callable(home) else "",
-        )
+        log.info("slot ended (%s): rig stopped%s", action.reason, " and homed" if homed else "")
 
     def on_run_started(self, run_id: int, operator: str | None) -> None:
         """File a run under the slot in progress (the lab calls this as a run starts)."""

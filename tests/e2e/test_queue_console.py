@@ -383,6 +383,24 @@ def test_join_confirm_run_expire_handover_preempt_release(
         lecturer, "#sessions-card", ["#sessions-card button", "#sessions-card th"]
     )
 
+    phase("revoke")
+    # --- the lecturer revokes Bob: off the rig at once, and blocked from rejoining ----------
+    problems += layout_problems(lecturer, "#lecturer-card", ["#lecturer-controls button"])
+    expect(lp.locator("#lecturer-revoke")).to_be_enabled()
+    lp.click("#lecturer-revoke")
+    expect(bob.page.locator("#queue-notice")).to_have_attribute("data-why", "ended")
+    bob.wait("document.body.dataset.lease !== 'mine'")
+    expect(bob.page.locator("#run")).to_be_disabled()
+    expect(lp.locator("#lecturer-revoke")).to_be_disabled()
+    assert sessions(rest)[-1]["name"] == "Bob" and sessions(rest)[-1]["ended"] == "revoked"
+    bob.page.fill("#lease-name", "Bob")
+    bob.page.click("#lease-claim")
+    # The page's own try is refused and says why (the server's message, in the toast).
+    expect(bob.page.locator("#toast")).to_contain_text("removed by the lecturer")
+    assert bob.js("document.body.dataset.queue") == "observer"
+    r = rest.post("/api/queue", json={"name": "Bob"})
+    assert r.status_code == 403 and r.json()["code"] == "blocked", r.text
+
     assert problems == []
     for name, t in tabs.items():
         assert t.errors == [], (name, t.errors)

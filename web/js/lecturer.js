@@ -40,6 +40,7 @@ export class LecturerPanel {
     $("#lecturer-preempt").addEventListener("click", () => this.act("/api/lease/preempt", undefined, "You hold the rig"));
     $("#lecturer-release").addEventListener("click", () => this.act("/api/lease/release", undefined, "Handed back to the queue"));
     $("#lecturer-skip").addEventListener("click", () => this.act("/api/queue/skip", undefined, "Turn skipped"));
+    $("#lecturer-revoke").addEventListener("click", () => this.revoke());
     $("#lecturer-extend").addEventListener("click", () => this.extend());
     $("#lecturer-pause").addEventListener("click", () => this.act("/api/queue/pause", undefined, "Queue paused"));
     $("#lecturer-resume").addEventListener("click", () => this.act("/api/queue/resume", undefined, "Queue resumed"));
@@ -113,6 +114,10 @@ export class LecturerPanel {
     $("#lecturer-preempt").disabled = Boolean(lecturerHolds);
     $("#lecturer-release").disabled = !lecturerHolds;
     $("#lecturer-skip").disabled = !student;
+    $("#lecturer-revoke").disabled = !student;
+    $("#lecturer-revoke").title = student
+      ? `End ${h.name}'s slot now (the run is stopped, the rig homed); blocked from rejoining for ${clock(q.rejoin_block_s)}`
+      : "No student holds the rig";
     $("#lecturer-extend").disabled = !(student && h.phase === "active");
     $("#lecturer-pause").hidden = q.paused;
     $("#lecturer-resume").hidden = !q.paused;
@@ -179,6 +184,13 @@ export class LecturerPanel {
 
   remove(name) {
     return this.act("/api/queue/remove", { name }, `${name} removed from the queue`);
+  }
+
+  /** The holder off the rig (POST /api/queue/remove on the holder: the slot ends "revoked"). */
+  revoke() {
+    const h = this.q && this.q.holder;
+    if (!h || h.role !== "student") return;
+    return this.act("/api/queue/remove", { name: h.name }, `${h.name}'s slot revoked`);
   }
 
   extend() {
