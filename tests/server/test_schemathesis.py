@@ -54,6 +54,7 @@ def fuzz_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer
         lease_ttl_s="3600",
         simulate_max_duration_s="5",
         run_max_s="1",
+        loop_spin_s="0",  # no fuzzed case needs sub-ms timing: the CPU goes to the cases
     )
     yield server
     code = server.stop()
