@@ -155,8 +155,9 @@ class Settings(BaseSettings):
         0.0005,
         ge=1e-5,
         le=0.1,
-        description="[s] interpreter lock switch interval while the control thread runs in "
-        "this process (Python's default 5 ms would let any busy thread delay a cycle by 5 ms)",
+        description="[s] the server's interpreter lock switch interval (Python's default 5 ms "
+        "would let any busy thread delay a request, or a loop thread in this process, 5 ms "
+        "per turn)",
     )
     web_dir: Path | None = Field(
         None, description="Static console directory served at / (default: the repo's web/)."

@@ -160,9 +160,11 @@ class Lab:
     # --- lifecycle -----------------------------------------------------------------------
     def start(self, *, scene: bool | None = None) -> None:
         """Start the control thread (thread runner), the pump and the 3D scene (if wanted)."""
+        # Python's 5 ms switch interval lets any busy thread (a closing run's parse, the
+        # scene) keep the event loop, and a loop thread of this process, waiting 5 ms per
+        # turn; at 0.5 ms a request at a run's close waited 15-21 ms, not 22-38.
+        sys.setswitchinterval(self.settings.switch_interval_s)
         if isinstance(self.loop, ControlLoop):  # a thread of this process: start it here
-            # Python's 5 ms switch interval would let any busy thread delay a cycle by 5 ms.
-            sys.setswitchinterval(self.settings.switch_interval_s)
             self.loop.start()
         if self.settings.viser if scene is None else scene:
             self._scene_columns = viz.SceneColumns.from_schema(self.schema)

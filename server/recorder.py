@@ -38,7 +38,7 @@ import re
 import shutil
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -52,6 +52,9 @@ __all__ = [
     "RunNotFound",
     "RecordingFailed",
     "load_csv",
+    "iter_csv_lines",
+    "parse_rows",
+    "is_numeric_row",
     "json_safe",
     "run_dir_name",
     "csv_filename",
@@ -97,17 +100,82 @@ class RecordingFailed(OSError):
     """Writing the active run failed (disk full, read-only...); the recording has stopped."""
 
 
+#: Rows per chunk when a CSV is read back: ~7 MB of text, 3 MB of float64 at 19 columns.
+CHUNK_ROWS = 20_000
+#: [B] read from a CSV at a time: one decode and split of it holds the GIL for about 1 ms.
+READ_BYTES = 1 << 20
+#: [B] of CSV text per ``numpy.loadtxt`` call (about 2 ms of parsing). One call holds the GIL
+#: throughout, and the server's event loop (state, e-stop, the stream) waits that long: a
+#: whole 60 s run in one call froze it for 250 ms, a 600 s run would for seconds
+#: (bench/bench_run_close.py).
+PARSE_BYTES = 1 << 16
+
+
+def iter_csv_lines(
+    path: Path, offset: int, width: int, rows: int, *, unterminated: bool = False
+) -> Iterator[list[str]]:
+    """The data lines of a CSV from byte ``offset``, ``rows`` lines at a time; a line without
+    ``width`` fields is left out. An unterminated last line (a run still being written, or
+    cut by a crash) is left out too, unless ``unterminated`` and it is all numbers."""
+    with open(path, "rb") as f:
+        f.seek(offset)
+        rest = b""
+        batch: list[str] = []
+        while True:
+            block = f.read(READ_BYTES)
+            if not block:
+                break
+            block = rest + block
+            cut = block.rfind(b"\n")
+            if cut < 0:
+                rest = block
+                continue
+            rest = block[cut + 1 :]
+            for line in block[:cut].decode("utf-8").split("\n"):
+                if line and line.count(",") == width - 1:
+                    batch.append(line.rstrip("\r"))
+                if len(batch) >= rows:
+                    yield batch
+                    batch = []
+        tail = rest.decode("utf-8", "replace").rstrip("\r")
+        if unterminated and tail.count(",") == width - 1 and is_numeric_row(tail):
+            batch.append(tail)
+        if batch:
+            yield batch
+
+
+def is_numeric_row(line: str) -> bool:
+    """Every comma-separated field of ``line`` reads as a float."""
+    try:
+        [float(x) for x in line.split(",")]
+    except ValueError:
+        return False
+    return True
+
+
+def parse_rows(lines: Sequence[str], width: int) -> np.ndarray:
+    """CSV lines as a float64 (n, width) array, about ``PARSE_BYTES`` of text per parse."""
+    per = max(1, PARSE_BYTES // (len(lines[0]) + 1)) if lines else 1  # rows are alike in length
+    pieces = [
+        np.loadtxt(lines[k : k + per], delimiter=",", ndmin=2, dtype=np.float64)
+        for k in range(0, len(lines), per)
+    ]
+    if not pieces:
+        return np.empty((0, width))
+    return pieces[0] if len(pieces) == 1 else np.concatenate(pieces)
+
+
 def load_csv(path: Path) -> tuple[list[str], np.ndarray]:
     """Column names (units stripped) and rows of a samples CSV (empty: a (0, n) array)."""
-    with open(path, encoding="utf-8") as f:
-        header = [column_name(c) for c in f.readline().strip().split(",")]
-        text = f.read()
-    lines = text.splitlines()
-    if lines and lines[-1].count(",") != len(header) - 1:  # a half-written last line
-        lines = lines[:-1]
-    if not lines:
-        return header, np.empty((0, len(header)))
-    return header, np.loadtxt(lines, delimiter=",", ndmin=2)
+    with open(path, "rb") as f:
+        first = f.readline()
+    header = [column_name(c) for c in first.decode("utf-8").strip().split(",")]
+    width = len(header)
+    batches = iter_csv_lines(path, len(first), width, CHUNK_ROWS, unterminated=True)
+    pieces = [parse_rows(b, width) for b in batches]
+    if not pieces:
+        return header, np.empty((0, width))
+    return header, pieces[0] if len(pieces) == 1 else np.concatenate(pieces)
 
 
 def _write_all(f: BinaryIO, data: bytes) -> None:

@@ -24,7 +24,15 @@ import numpy.typing as npt
 
 from controlcore.signals import SampleSchema
 
-from .recorder import META, SAMPLES, RunNotFound
+from .recorder import (
+    CHUNK_ROWS,
+    META,
+    SAMPLES,
+    RunNotFound,
+    is_numeric_row,
+    iter_csv_lines,
+    parse_rows,
+)
 
 __all__ = [
     "RunData",
@@ -40,8 +48,6 @@ __all__ = [
 ]
 
 FloatArray = npt.NDArray[np.float64]
-CHUNK_ROWS = 20_000  # rows per chunk: ~7 MB of text, 3 MB of float64 at 19 columns
-_CHUNK_BYTES = 1 << 22
 _UNIT_IN_NAME = re.compile(r"^\s*([^\[\]]+?)\s*\[([^\[\]]*)\]\s*$")
 
 # Units of the recorder's columns when controlcore.signals.SampleSchema is not there yet
@@ -101,14 +107,6 @@ def parse_header(line: str) -> tuple[list[str], dict[str, str]]:
     return names, units
 
 
-def _is_numeric_row(line: str) -> bool:
-    try:
-        [float(x) for x in line.split(",")]
-    except ValueError:
-        return False
-    return True
-
-
 def run_dir(data_dir: Path, run_id: int) -> Path:
     """The folder of run ``run_id`` under the recorder's data directory (RunNotFound if none)."""
     path = Path(data_dir) / f"run-{int(run_id):06d}"
@@ -154,34 +152,12 @@ class RunData:
     def iter_lines(self, rows: int = CHUNK_ROWS) -> Iterator[list[str]]:
         """The data rows as text, ``rows`` complete lines at a time (a half-written or
         malformed last line is left out, as the recorder's reader does)."""
-        width = len(self.fields)
-        with open(self.csv_path, "rb") as f:
-            f.seek(self.data_offset)
-            rest = b""
-            batch: list[str] = []
-            while True:
-                block = f.read(_CHUNK_BYTES)
-                if not block:
-                    break
-                block = rest + block
-                cut = block.rfind(b"\n")
-                if cut < 0:
-                    rest = block
-                    continue
-                rest = block[cut + 1 :]
-                for line in block[:cut].decode("utf-8").split("\n"):
-                    if line and line.count(",") == width - 1:
-                        batch.append(line.rstrip("\r"))
-                    if len(batch) >= rows:
-                        yield batch
-                        batch = []
-            if batch:
-                yield batch
+        return iter_csv_lines(self.csv_path, self.data_offset, len(self.fields), rows)
 
     def iter_chunks(self, rows: int = CHUNK_ROWS) -> Iterator[FloatArray]:
         """The data rows as float64 arrays of shape (≤rows, n_columns)."""
         for lines in self.iter_lines(rows):
-            yield np.loadtxt(lines, delimiter=",", ndmin=2, dtype=np.float64)
+            yield parse_rows(lines, len(self.fields))
 
     def load(self) -> FloatArray:
         """All rows at once (short runs, metrics); shape (n_rows, n_columns)."""
@@ -281,7 +257,7 @@ def open_run(path: Path) -> RunData:
         offset = len(header)
         second = f.readline()
     names, units = parse_header(header.decode("utf-8"))
-    if second.endswith(b"\n") and not _is_numeric_row(second.decode("utf-8").strip()):
+    if second.endswith(b"\n") and not is_numeric_row(second.decode("utf-8").strip()):
         # A units row under a plain header.
         cells = second.decode("utf-8").strip().split(",")
         if len(cells) == len(names):

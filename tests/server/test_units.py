@@ -1,5 +1,5 @@
 """The server's small parts without a server: settings, lease rules on a fake clock, frame
-encoding, recorder recovery."""
+encoding, recorder recovery, reading a CSV back in bounded pieces."""
 
 from __future__ import annotations
 
@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+import server.recorder as recorder_module
 from server.config import Settings, is_loopback
-from server.recorder import RunRecorder, load_csv, run_dir_name
+from server.recorder import PARSE_BYTES, RunRecorder, iter_csv_lines, load_csv, run_dir_name
 from server.stream import encode_frame_body
 
 
@@ -138,3 +139,43 @@ def test_a_failing_close_hook_leaves_the_run_complete(tmp_path: Path) -> None:
     rec.append(np.array([[0.0, 1.0], [0.001, 1.0]]), 0)
     rec.finish({"end_seq": 1, "end_reason": "run complete"}, wait=True)
     assert rec.get(run_id)["status"] == "complete"
+
+
+def test_a_csv_is_read_back_in_pieces_no_parse_longer_than_its_budget(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """One numpy.loadtxt call holds the interpreter lock throughout, so the server's event
+    loop waits for it: the rows must come back equal to one whole-file parse (numpy's own,
+    the independent reference) while no call sees more than PARSE_BYTES of text (plus the
+    line that crosses the budget)."""
+    rng = np.random.default_rng(7)
+    rows = rng.standard_normal((12_345, 5)) * 10.0 ** rng.integers(-6, 6, (12_345, 5))
+    path = tmp_path / "samples.csv"
+    text = "\n".join(",".join(repr(float(v)) for v in row) for row in rows)
+    path.write_text("a [s],b [m],c,d,e\n" + text + "\n")
+    sizes: list[int] = []
+    real = np.loadtxt
+
+    def spy(lines, *args, **kwargs):
+        sizes.append(sum(len(line) + 1 for line in lines))
+        return real(lines, *args, **kwargs)
+
+    monkeypatch.setattr(recorder_module.np, "loadtxt", spy)
+    names, data = load_csv(path)
+    monkeypatch.undo()
+    assert names == ["a", "b", "c", "d", "e"]
+    np.testing.assert_array_equal(data, np.loadtxt(path, delimiter=",", skiprows=1))
+    longest_line = max(len(line) + 1 for line in text.split("\n"))
+    assert len(sizes) > 1 and max(sizes) <= PARSE_BYTES + longest_line, max(sizes)
+
+
+def test_an_unterminated_last_line_is_kept_only_when_asked_and_whole(tmp_path: Path) -> None:
+    path = tmp_path / "samples.csv"
+    path.write_text("1.0,2.0\n3.0,4.0\n5.0,6")  # a crash mid-write leaves the last line open
+    lines = [x for b in iter_csv_lines(path, 0, 2, 100) for x in b]
+    assert lines == ["1.0,2.0", "3.0,4.0"]  # a reader of a run still being written
+    kept = [x for b in iter_csv_lines(path, 0, 2, 100, unterminated=True) for x in b]
+    assert kept == ["1.0,2.0", "3.0,4.0", "5.0,6"]  # the recovery of a cut run counts it
+    path.write_text("1.0,2.0\n3.0,-")  # cut inside a number: not a row
+    cut = [x for b in iter_csv_lines(path, 0, 2, 100, unterminated=True) for x in b]
+    assert cut == ["1.0,2.0"]
