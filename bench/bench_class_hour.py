@@ -25,6 +25,7 @@ before the crash was lost. It prints a table of the figures and exits 1 if a che
 from __future__ import annotations
 
 import argparse
+import shutil
 import signal
 import sys
 import tempfile
@@ -85,8 +86,6 @@ class Lab:
 class Student:
     name: str
     token: str
-    joined_at: float  # [s] server clock
-    eta_s: float  # the ETA the join answered
     offers: list[dict[str, Any]] = field(default_factory=list)  # the rig's state at each offer
     runs: list[int] = field(default_factory=list)
     ran: threading.Event = field(default_factory=threading.Event)  # a run of theirs started
@@ -192,8 +191,7 @@ def main() -> int:
         r = lab.call(lect, "POST", "/api/queue", json={"name": f"s{i:02d}"})
         assert r.status_code == 200, r.text
         j = r.json()
-        now = lab.call(lect, "GET", "/api/queue").json()["now"]
-        students.append(Student(j["name"], j["token"], now, j["eta_s"]))
+        students.append(Student(j["name"], j["token"]))
     by_name = {s.name: s for s in students}
     # The lecturer moves the last to the head (s01 already holds its offer).
     last = students[-1].name
@@ -244,6 +242,7 @@ def main() -> int:
     wall_s = time.monotonic() - t_wall
     code = lab.server.stop()
     lect.close()
+    shutil.rmtree(data.parent, ignore_errors=True)
     return report(lab, students, promised, crashed, preempted, sessions, runs, before_sessions,
                   after_sessions, before_runs, after_runs, restart_s, wall_s, code,
                   slot_s, handover_s, crash_at, etas)  # fmt: skip

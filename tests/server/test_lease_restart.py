@@ -134,9 +134,18 @@ def test_model_change_only_while_idle(server: LiveServer) -> None:
 
 def test_simulate_leaves_the_live_rig_alone(server: LiveServer) -> None:
     url = server.url
-    # The previous test's lease ended its slot, and a slot's end homes the rig (RUNNING
-    # "homing"): compare against the rig once it is at rest.
-    wait_for(lambda: HTTP.get(url + "/api/state").json()["mode"] == "IDLE", 60, "rig idle")
+
+    # The previous test's lease ended its slot, and a slot's end stops and homes the rig
+    # (RUNNING "homing") from the queue's timer thread, a moment after the release: the rig
+    # may still be IDLE before the homing starts. Compare against it once the queue says the
+    # rig has been made safe, and it is at rest.
+    def at_rest() -> bool:
+        handover = HTTP.get(url + "/api/queue").json()["handover"]
+        if handover is not None and handover["making_safe"]:
+            return False
+        return HTTP.get(url + "/api/state").json()["mode"] == "IDLE"
+
+    wait_for(at_rest, 60, "rig made safe and idle")
     before = HTTP.get(url + "/api/state").json()
     body = {
         "controller": {"name": "joint_pd", "gains": {"kp": 1.5, "kd": 0.6}},
