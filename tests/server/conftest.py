@@ -1,12 +1,39 @@
-"""Fixtures for the server tests (see ``server_harness``): one real server for the session."""
+"""Fixtures for the server tests (see ``server_harness``): one real server for the session,
+and the fixed-seed fuzz run started beside them."""
 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from typing import Any
 
 import httpx
 import pytest
 from server_harness import LECTURER_TOKEN, LiveServer, start_server
+
+FUZZ_TEST = "test_fuzz_all_phases"
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _fuzz_beside_the_server_tests(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[Any]:
+    """As the first server test starts, start the fixed-seed fuzz run in the background
+    (test_schemathesis.BackgroundFuzz), if its test is selected: it then runs beside these
+    tests instead of in front of its own."""
+    if not any(item.name == FUZZ_TEST for item in request.session.items):
+        yield None
+        return
+    from test_schemathesis import BackgroundFuzz
+
+    fuzz = BackgroundFuzz(tmp_path_factory.mktemp("fuzz-background"))
+    yield fuzz
+    fuzz.close()  # stops its server if the test did not (a run cut short)
+
+
+@pytest.fixture
+def background_fuzz(_fuzz_beside_the_server_tests: Any) -> Any:
+    assert _fuzz_beside_the_server_tests is not None, f"{FUZZ_TEST} was not collected"
+    return _fuzz_beside_the_server_tests
 
 
 @pytest.fixture(scope="session")

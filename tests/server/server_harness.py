@@ -62,10 +62,13 @@ class LiveServer:
         return self.proc.returncode
 
 
-def start_server(data_dir: Path, *, log_path: Path | None = None, **settings: str) -> LiveServer:
+def start_server(
+    data_dir: Path, *, log_path: Path | None = None, nice: int = 0, **settings: str
+) -> LiveServer:
     """Start a server with ``FLEXLAB_<KEY>=value`` settings and wait until it is healthy.
 
-    The log goes to ``log_path`` (default ``data_dir/server.log``).
+    The log goes to ``log_path`` (default ``data_dir/server.log``); ``nice`` lowers the
+    priority of the server and its children (a server that runs beside other tests).
     """
     data_dir.mkdir(parents=True, exist_ok=True)
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -96,6 +99,7 @@ def start_server(data_dir: Path, *, log_path: Path | None = None, **settings: st
         cwd=ROOT,
         stdout=log,
         stderr=subprocess.STDOUT,
+        preexec_fn=(lambda: os.nice(nice)) if nice else None,
     )
     sock.close()
     url = f"http://127.0.0.1:{port}"
