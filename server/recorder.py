@@ -54,6 +54,7 @@ __all__ = [
     "load_csv",
     "iter_csv_lines",
     "parse_rows",
+    "stack_rows",
     "is_numeric_row",
     "json_safe",
     "run_dir_name",
@@ -160,6 +161,11 @@ def parse_rows(lines: Sequence[str], width: int) -> np.ndarray:
         np.loadtxt(lines[k : k + per], delimiter=",", ndmin=2, dtype=np.float64)
         for k in range(0, len(lines), per)
     ]
+    return stack_rows(pieces, width)
+
+
+def stack_rows(pieces: Sequence[np.ndarray], width: int) -> np.ndarray:
+    """Row blocks one under the other (no copy for a single block; none: a (0, width) array)."""
     if not pieces:
         return np.empty((0, width))
     return pieces[0] if len(pieces) == 1 else np.concatenate(pieces)
@@ -172,10 +178,7 @@ def load_csv(path: Path) -> tuple[list[str], np.ndarray]:
     header = [column_name(c) for c in first.decode("utf-8").strip().split(",")]
     width = len(header)
     batches = iter_csv_lines(path, len(first), width, CHUNK_ROWS, unterminated=True)
-    pieces = [parse_rows(b, width) for b in batches]
-    if not pieces:
-        return header, np.empty((0, width))
-    return header, pieces[0] if len(pieces) == 1 else np.concatenate(pieces)
+    return header, stack_rows([parse_rows(b, width) for b in batches], width)
 
 
 def _write_all(f: BinaryIO, data: bytes) -> None:

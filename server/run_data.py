@@ -32,6 +32,7 @@ from .recorder import (
     is_numeric_row,
     iter_csv_lines,
     parse_rows,
+    stack_rows,
 )
 
 __all__ = [
@@ -161,10 +162,7 @@ class RunData:
 
     def load(self) -> FloatArray:
         """All rows at once (short runs, metrics); shape (n_rows, n_columns)."""
-        chunks = list(self.iter_chunks())
-        if not chunks:
-            return np.empty((0, len(self.fields)))
-        return np.concatenate(chunks) if len(chunks) > 1 else chunks[0]
+        return stack_rows(list(self.iter_chunks()), len(self.fields))
 
     def columns(self, names: Sequence[str] | None = None) -> dict[str, FloatArray]:
         """Whole columns by name (through the binary sidecar: only these columns are read)."""

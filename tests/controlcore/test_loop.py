@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+import signal
 import threading
 import time
 
@@ -443,9 +445,6 @@ def test_a_blocking_read_faults_as_a_stall_before_any_torque() -> None:
 
 
 def test_sigstop_of_the_loop_process_faults_naming_the_stall() -> None:
-    import os
-    import signal
-
     limits = SafetyLimits(
         max_consecutive_overruns=10**6, max_overruns_per_second=10**6, max_stall_s=0.15
     )
@@ -489,9 +488,6 @@ def test_sigstop_of_the_loop_process_faults_naming_the_stall() -> None:
 
 
 def test_a_dead_process_keeps_the_status_shape_and_reset_restores_what_was_live() -> None:
-    import os
-    import signal
-
     proc = LoopProcess(
         functools.partial(SimRig, clock="realtime"), rate_hz=1000.0, spin_s=0.0, limits=LENIENT
     )
@@ -542,9 +538,6 @@ class CrashingRig(SimRig):
 
 
 def test_a_killed_loop_process_is_noticed_through_its_lifeline() -> None:
-    import os
-    import signal
-
     proc = LoopProcess(
         functools.partial(SimRig, clock="realtime"), rate_hz=1000.0, spin_s=0.0, limits=LENIENT
     )
@@ -577,24 +570,15 @@ def test_a_loop_thread_that_ends_in_a_live_process_is_noticed_and_the_process_ki
         assert not st.alive and st.mode == "FAULT"
         assert "thread ended" in st.reason, st.reason
         child.join(10.0)
-        assert child.exitcode == -signal_number("SIGKILL")  # made safe: the parent killed it
+        assert child.exitcode == -signal.SIGKILL  # made safe: the parent killed it
         assert proc.reset()["restarted"] is True and proc.status().alive
     finally:
         proc.shutdown()
 
 
-def signal_number(name: str) -> int:
-    import signal
-
-    return int(getattr(signal, name))
-
-
 def test_process_validates_and_designs_in_the_parent() -> None:
     """A bad gain is refused without the child (stopped here), a design ships to it, and a
     status of a child that does not answer says so instead of raising."""
-    import os
-    import signal
-
     proc = LoopProcess(
         functools.partial(SimRig, clock="realtime"), rate_hz=1000.0, spin_s=0.0, limits=LENIENT
     )

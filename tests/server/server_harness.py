@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -62,6 +63,11 @@ class LiveServer:
         return self.proc.returncode
 
 
+def lower_priority(nice: int) -> Callable[[], None] | None:
+    """A ``preexec_fn`` that renices the child (None for 0): for what runs beside the tests."""
+    return (lambda: os.nice(nice)) if nice else None
+
+
 def start_server(
     data_dir: Path, *, log_path: Path | None = None, nice: int = 0, **settings: str
 ) -> LiveServer:
@@ -99,7 +105,7 @@ def start_server(
         cwd=ROOT,
         stdout=log,
         stderr=subprocess.STDOUT,
-        preexec_fn=(lambda: os.nice(nice)) if nice else None,
+        preexec_fn=lower_priority(nice),
     )
     sock.close()
     url = f"http://127.0.0.1:{port}"

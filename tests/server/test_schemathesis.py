@@ -32,7 +32,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from server_harness import LiveServer, start_server
+from server_harness import LiveServer, lower_priority, start_server
 
 HERE = Path(__file__).parent
 SCHEMATHESIS = Path(sys.executable).with_name("schemathesis")
@@ -185,7 +185,7 @@ def _run_cli(
     t0 = time.perf_counter()
     proc = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=out,
-        preexec_fn=(lambda: os.nice(nice)) if nice else None,
+        preexec_fn=lower_priority(nice),
     )  # fmt: skip
     if started is not None:
         started.cli = proc
@@ -200,8 +200,8 @@ def _run_cli(
     return FuzzRun(text, elapsed, proc.returncode)
 
 
-def _check(run: FuzzRun, *, seed: int) -> str:
-    """Check a run found nothing but tolerated cases; return its output."""
+def _check(run: FuzzRun, *, seed: int) -> None:
+    """Check a run found nothing but tolerated cases."""
     text = run.text
     generated = re.search(r"(\d+) generated", text)
     assert generated, text[-5000:]
@@ -224,7 +224,6 @@ def _check(run: FuzzRun, *, seed: int) -> str:
     if tolerated:
         print(f"{tolerated} tolerated (loop_down 503 or transport timeout) cases")
     assert not real, f"seed={seed}\n" + "\n".join(real)
-    return text
 
 
 def test_fuzz_all_phases(background_fuzz: BackgroundFuzz) -> None:
