@@ -201,10 +201,21 @@ def _cmd_emulator(args: argparse.Namespace, rest: list[str]) -> int:
 
 
 # --- export and plot ---------------------------------------------------------------------
-def _run_dirs(data_dir: str, run_ids: list[str]) -> list[Path]:
+def _data_dir(given: str | None) -> str:
+    """``--data-dir`` if given, else the server's own setting (FLEXLAB_DATA_DIR or its
+    default), so export and plot find the runs the server recorded."""
+    if given:
+        return given
+    from server.config import Settings
+
+    return str(Settings().data_dir)
+
+
+def _run_dirs(data_dir: str | None, run_ids: list[str]) -> list[Path]:
     from server.recorder import RunNotFound
     from server.run_data import run_dir
 
+    data_dir = _data_dir(data_dir)
     out = []
     for rid in run_ids:
         if not rid.isdigit():
@@ -283,13 +294,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="a recorded run to CSV, MCAP or MAT")
     p.add_argument("run_id", help="run id (as listed by GET /api/runs)")
     p.add_argument("--format", choices=["csv", "mcap", "mat"], default="csv")
-    p.add_argument("--data-dir", default="data/runs", help="the server's data directory")
+    p.add_argument(
+        "--data-dir", help="the server's data directory (FLEXLAB_DATA_DIR, default data/runs)"
+    )
     p.add_argument("--out", default="-", help="output file ('-' for stdout, csv only)")
 
     p = sub.add_parser("plot", help="a recorded run's figure (several: overlaid) as PNG")
     p.add_argument("run_ids", nargs="+", help="run ids (as listed by GET /api/runs)")
     p.add_argument("--align", choices=["start", "step"], default="start")
-    p.add_argument("--data-dir", default="data/runs", help="the server's data directory")
+    p.add_argument(
+        "--data-dir", help="the server's data directory (FLEXLAB_DATA_DIR, default data/runs)"
+    )
     p.add_argument("--out", default="runs.png", help="output PNG")
     return parser
 

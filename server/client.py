@@ -286,8 +286,16 @@ class LabClient:
     def estop(self) -> ModeOut:
         return ModeOut.model_validate(self._call("POST", "/api/estop"))
 
-    def reset(self) -> ModeOut:
-        return ModeOut.model_validate(self._call("POST", "/api/reset"))
+    def reset(self, *, rig: bool = False) -> ModeOut:
+        """Leave FAULT/ESTOP; ``rig=True`` also puts the simulated rig back at rest at θ = 0
+        (409 on hardware, where :meth:`home` is the way back)."""
+        body = {"rig": True} if rig else None
+        return ModeOut.model_validate(self._call("POST", "/api/reset", json_body=body))
+
+    def home(self) -> dict[str, Any]:
+        """Bring the arm to rest at θ = 0 with the slow, torque-limited homing move; blocks
+        until it ends and returns how (``mode`` IDLE and ``reason`` "homed" on success)."""
+        return self._call("POST", "/api/home", timeout=120.0)
 
     # --- model ---------------------------------------------------------------------------
     def model(self) -> ModelOut:

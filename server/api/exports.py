@@ -100,8 +100,20 @@ def _stream(blocks: Iterator[bytes], media: str, filename: str) -> StreamingResp
     return StreamingResponse(blocks, media_type=media, headers=_attachment(filename))
 
 
+# A binary body declared as such, so that clients generated from the OpenAPI keep the bytes:
+# with an empty schema, or a media type it does not know (image/png, application/zip ...),
+# openapi-python-client drops the body. The real type comes first; the generic
+# application/octet-stream beside it is the binary type every generator understands.
+BINARY_SCHEMA: dict[str, Any] = {"schema": {"type": "string", "format": "binary"}}
+
+
+def _binary(media_type: str, description: str) -> dict[int | str, dict[str, Any]]:
+    content = {media_type: BINARY_SCHEMA, "application/octet-stream": BINARY_SCHEMA}
+    return {200: {"content": content, "description": description}}
+
+
 def _png(content: dict[str, Any]) -> dict[int | str, dict[str, Any]]:
-    return {200: {"content": content, "description": "a PNG figure"}}
+    return _binary(next(iter(content)), "a PNG figure")
 
 
 # Fixed paths first: /compare and /export.zip are not run ids.
@@ -130,7 +142,7 @@ def read_runs_compare_png(
 @router.get(
     "/export.zip",
     response_class=StreamingResponse,
-    responses={200: {"content": {MEDIA_TYPES["zip"]: {}}, "description": "a zip of runs"}},
+    responses=_binary(MEDIA_TYPES["zip"], "a zip of runs"),
 )
 def download_runs_zip(
     data_dir: DataDir,
@@ -147,7 +159,7 @@ def download_runs_zip(
 @router.get(
     "/{run_id}/data.mcap",
     response_class=StreamingResponse,
-    responses={200: {"content": {MEDIA_TYPES["mcap"]: {}}, "description": "MCAP file"}},
+    responses=_binary(MEDIA_TYPES["mcap"], "MCAP file"),
 )
 def download_run_mcap(data_dir: DataDir, run_id: RunId) -> StreamingResponse:
     """The run as MCAP (Foxglove, Lichtblick, PlotJuggler): samples, events, metadata."""
@@ -158,7 +170,7 @@ def download_run_mcap(data_dir: DataDir, run_id: RunId) -> StreamingResponse:
 @router.get(
     "/{run_id}/data.mat",
     response_class=StreamingResponse,
-    responses={200: {"content": {MEDIA_TYPES["mat"]: {}}, "description": "MATLAB v5 file"}},
+    responses=_binary(MEDIA_TYPES["mat"], "MATLAB v5 file"),
 )
 def download_run_mat(data_dir: DataDir, run_id: RunId) -> StreamingResponse:
     """The run as a MATLAB v5 file: one variable per column, ``meta`` and ``units`` structs."""

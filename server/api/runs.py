@@ -67,7 +67,12 @@ def _read_upto(path: Path, size: int, chunk: int = 1 << 16) -> Iterator[bytes]:
 @router.get(
     "/runs/{run_id}/data.csv",
     response_class=StreamingResponse,
-    responses={200: {"content": {"text/csv": {}}, "description": "samples, one row per cycle"}},
+    responses={
+        200: {
+            "content": {"text/csv": {"schema": {"type": "string"}}},
+            "description": "samples, one row per cycle",
+        }
+    },
 )
 def download_run_csv(lab: LabDep, run_id: RunId) -> StreamingResponse:
     """The run's samples as CSV: header ``name [unit]`` (SI; ``[1]`` dimensionless), ``t`` from
