@@ -14,6 +14,7 @@ The paper presets (``flexlab reproduce``; section "paper presets (H1)" at the en
 from __future__ import annotations
 
 import io
+import textwrap
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -23,6 +24,7 @@ import numpy.typing as npt
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
 from controlcore.experiment import RunResult
 from controlcore.experiments import Preset, PresetOutput, run_preset
@@ -50,6 +52,8 @@ Align = Literal["start", "step"]
 # --- recorded runs (H7) ----------------------------------------------------------------------
 _PLOT_PX = 2000  # envelope columns per trace: more than the figure's pixels across
 _DPI = 120
+_TITLE_CHARS = 90  # [characters] a suptitle line on the 8-inch run figure
+_LEGEND_CHARS = 60  # [characters] a legend entry in one of the two columns of 9 inches
 # (column, axis label, scale to the plotted unit) of the panels.
 _RUN_PANELS = (
     (("reference", "hub_angle", "tip_angle"), "angle [rad]", 1.0),
@@ -114,14 +118,17 @@ def _mark_events(ax: Axes, run: RunData, shift: float) -> None:
             ax.axvline(ev["t_s"] - shift, color="0.5", linestyle=":", linewidth=0.8)
 
 
+def _wrap(text: str, width: int) -> str:
+    """Long gain strings on several lines: a legend or title never outgrows the figure."""
+    return "\n".join(textwrap.wrap(text, width, break_on_hyphens=False)) or text
+
+
 def _finish(fig: Figure, axes: Sequence[Axes], xlabel: str) -> None:
     for ax in axes:
         ax.grid(True, alpha=0.3)
         handles, labels = ax.get_legend_handles_labels()
-        # The runs first, the note on what dashed lines are last.
-        order = sorted(range(len(labels)), key=lambda k: labels[k].startswith("reference ("))
-        ax.legend([handles[k] for k in order], [labels[k] for k in order],
-                  loc="best", fontsize=8, framealpha=0.8)  # fmt: skip
+        if handles:
+            ax.legend(handles, labels, loc="best", fontsize=8, framealpha=0.8)
     axes[-1].set_xlabel(xlabel)
     fig.align_ylabels(axes)
 
@@ -142,8 +149,8 @@ def run_figure(run: RunData) -> Figure:
     changes = len(run.gain_history()) - 1
     extra = f", {changes} gain change{'s' if changes != 1 else ''}" if changes else ""
     fig.suptitle(
-        f"Run {run.run_id}: {controller_text(run.controller)}\n"
-        f"reference {_reference_text(run.reference)}{extra}",
+        _wrap(f"Run {run.run_id}: {controller_text(run.controller)}", _TITLE_CHARS)
+        + f"\nreference {_reference_text(run.reference)}{extra}",
         fontsize=11,
     )
     return fig
@@ -165,16 +172,23 @@ def compare_figure(runs: Sequence[RunData], *, align: Align = "start") -> Figure
         t = t - shift
         for ax, (c, _, scale) in zip(axes, _COMPARE_PANELS, strict=True):
             if c in values:
-                ax.plot(t, scale * values[c], color=colour, linewidth=1.1, label=run.label())
+                ax.plot(t, scale * values[c], color=colour, linewidth=1.1)
             if c in ("hub_angle", "tip_angle") and "reference" in values:
-                # One legend entry says what dashed means; the colour says whose it is.
-                label = "reference (dashed, run colour)" if k == 0 else "_nolegend_"
                 ax.plot(t, values["reference"], color=colour, linestyle="--", linewidth=0.8,
-                        alpha=0.7, label=label)  # fmt: skip
+                        alpha=0.7)  # fmt: skip
     for ax, (_, ylabel, _) in zip(axes, _COMPARE_PANELS, strict=True):
         ax.set_ylabel(ylabel)
     xlabel = "time from the reference step [s]" if align == "step" else "time from run start [s]"
     _finish(fig, axes, xlabel)
+    # One legend for the figure, under the axes: a run's full gain string wraps there instead
+    # of covering a panel or pushing the axes aside. The colour says whose line it is.
+    handles = [
+        Line2D([], [], color=colours[k % len(colours)], linewidth=1.6) for k in range(len(runs))
+    ]
+    labels = [_wrap(r.label(), _LEGEND_CHARS) for r in runs]
+    handles.append(Line2D([], [], color="0.3", linestyle="--", linewidth=0.8))
+    labels.append("reference (dashed, in the run's colour)")
+    fig.legend(handles, labels, loc="outside lower center", ncols=2, fontsize=8, frameon=False)
     ids = ", ".join(str(r.run_id) for r in runs)
     fig.suptitle(f"Runs {ids} compared", fontsize=11)
     return fig
