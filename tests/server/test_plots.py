@@ -115,11 +115,11 @@ def test_compare_figure_texts_and_cli_writer(data_dir: Path, tmp_path: Path) -> 
     assert [ax.get_ylabel() for ax in axes] == [
         "hub angle [rad]", "tip angle [rad]", "tip deflection [mm]", "torque [N m]",
     ]  # fmt: skip
-    legend = [t.get_text() for t in axes[1].get_legend().get_texts()]
-    assert legend == [
+    (legend,) = fig.legends  # one legend for the figure, under the axes
+    assert [t.get_text() for t in legend.get_texts()] == [
         "run 1: joint_pd kp=1.5 kd=0.6",
         "run 2: joint_pd kp=4 kd=0.9",
-        "reference (dashed, run colour)",
+        "reference (dashed, in the run's colour)",
     ]
     out = write_plot([data_dir / "run-000001", data_dir / "run-000002"], tmp_path / "c.png")
     assert decode(out.read_bytes()).shape[:2] == (9 * DPI, 9 * DPI)
