@@ -43,7 +43,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
-sys.path.insert(0, str(ROOT / "tests"))
 
 from bench_server import (  # noqa: E402 - after the path set-up
     LECTURER,
@@ -64,7 +63,8 @@ STATE_HZ = 10.0  # [1/s] state probes during the run
 def viewers(url: str, n: int, start: Any, seconds: float, out: mp.Queue, ready: Any) -> None:
     """n scripted 3D viewers in one asyncio process; frames counted over the window."""
     import websockets
-    from viz_viewers import CAMERA_HELLO, VISER_PROTOCOL
+
+    from devkit.viewers import CAMERA_HELLO, VISER_PROTOCOL
 
     async def one() -> dict[str, int]:
         frames = size = 0

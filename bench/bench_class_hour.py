@@ -38,9 +38,9 @@ from typing import Any
 import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests" / "server"))
+sys.path.insert(0, str(ROOT))
 
-from server_harness import LECTURER_TOKEN, LiveServer, start_server  # noqa: E402
+from devkit.live_server import LECTURER_TOKEN, LiveServer, start_server  # noqa: E402
 
 LECT = {"Authorization": f"Bearer {LECTURER_TOKEN}"}
 RUN_S = 2.0  # [s] each student's recorded run (inside the slot, so it ends "complete")

@@ -23,15 +23,12 @@ import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests" / "e2e"))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from bench_simulate import write_section  # noqa: E402
-from browser_harness import (  # noqa: E402
-    CHROMIUM_ARGS,
-    niced_chromium,
-    start_server,
-    stop_server,
-)
+
+from devkit.browser import CHROMIUM_ARGS, niced_chromium  # noqa: E402
+from devkit.live_server import start_server  # noqa: E402
 
 CONFIGS = [  # (label, viewport, 3D view on)
     ("1280×720, charts only (3D view hidden)", (1280, 720), False),
@@ -86,7 +83,7 @@ def main() -> None:
                     ctx.close()
                 browser.close()
         finally:
-            stop_server(server)
+            server.stop(20.0)
     lines = [
         "| configuration (one tab, sine running) | chart frames/s | chart script median [ms] "
         "| 3D view frames/s |",

@@ -1,6 +1,6 @@
 """Replay in the console (issue 17): time to first frame of a 600 s replay, and page memory.
 
-A real server (tests/server/server_harness.py) serves a data directory holding two synthetic
+A real server (devkit/live_server.py) serves a data directory holding two synthetic
 runs written by the recorder (``bench_replay.make_run``): a 10 s run (the baseline) and a
 600 s × 1 kHz run (600,000 rows). Headless chromium (the system's, niced and pinned off the
 loop's CPU as in the browser tests) opens the console with its 3D view off (the 3D view's
@@ -37,13 +37,12 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests" / "e2e"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_replay import make_run  # noqa: E402
-from browser_harness import CHROMIUM, CHROMIUM_ARGS, niced_chromium  # noqa: E402
 
-from tests.server.server_harness import start_server  # noqa: E402
+from devkit.browser import CHROMIUM, CHROMIUM_ARGS, niced_chromium  # noqa: E402
+from devkit.live_server import start_server  # noqa: E402
 
 VIEWPORT = {"width": 1280, "height": 720}
 MB = 1e6

@@ -10,37 +10,55 @@
    position) over SerialRig at each rate the emulator offers, 2 s each; sustained means no
    loop overrun, no stale reading, no lost or corrupted frame and no FAULT. Run with the
    loop thread at normal priority, then SCHED_FIFO where allowed (``--no-fifo`` skips it).
+3. ``--steps N``: the README's emulator workflow N times: ``flexlab emulator --rate 1000`` in
+   its own process, a real server on ``--backend serial`` (uvicorn, loop process, shipped
+   limits), strain feedback, ``POST /api/run`` of a 1 rad step (homing first, the default);
+   how many end "run complete", and each run's cycles without a fresh reading (ridden through)
+   and the link's lost / late frames. ``--loop-process`` runs the same steps on the loop
+   process alone (``LoopProcess`` on the serial backend, what the server runs), and
+   ``--timing-limits-off`` there switches off the stall and overrun limits (every other limit,
+   the 20 ms staleness bound included, as shipped): a diagnostic that separates staleness
+   from a loaded machine's loop stalls.
 
     .venv/bin/python bench/bench_serial.py [--seconds 2] [--write-results]
+    .venv/bin/python bench/bench_serial.py --steps 20 [--step-seconds 3] [--write-results]
 
-With ``--write-results`` the figures replace the "## Serial path" section of bench/RESULTS.md.
+With ``--write-results`` the figures replace the "## Serial path" section of bench/RESULTS.md
+(``--steps``: the "## Serial workflow" section).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
+import json
+import math
 import os
 import platform
+import re
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests" / "hw"))  # the emulator child-process handle
-
-from hw_testkit import EmulatorProcess  # noqa: E402
 
 from controlcore.loop import ControlLoop  # noqa: E402
-from controlcore.safety import Mode  # noqa: E402
+from controlcore.loop_process import LoopProcess  # noqa: E402
+from controlcore.safety import Mode, SafetyLimits  # noqa: E402
+from devkit.emulator import EmulatorProcess  # noqa: E402
+from devkit.live_server import start_server, wait_run_closed  # noqa: E402
+from hw import make_backend  # noqa: E402
 from hw.emulator import EMULATOR_RATES_HZ  # noqa: E402
 from hw.serial_rig import SerialRig  # noqa: E402
 
 RESULTS = ROOT / "bench" / "RESULTS.md"
 SECTION = "## Serial path"
+WORKFLOW_SECTION = "## Serial workflow"
 
 
 def percentiles(x: list[float]) -> tuple[float, float, float]:
@@ -170,7 +188,8 @@ def report(rt_lock: dict, rt_stream: dict, runs: dict[str, list[dict]], seconds:
         "",
         f"Sustained rate: ControlLoop (real time, joint PD holding 0) over the serial path, "
         f"{seconds:g} s per rate; sustained = run complete with no overrun, no stale reading "
-        "and no lost or corrupted frame (one stale reading FAULTs the loop, by design).",
+        "and no lost or corrupted frame (a stale reading, no fresh sample for 20 ms, FAULTs the "
+        "loop; shorter gaps are ridden through).",
         "",
     ]
     for mode, rows in runs.items():
@@ -178,10 +197,191 @@ def report(rt_lock: dict, rt_stream: dict, runs: dict[str, list[dict]], seconds:
     return "\n".join(lines)
 
 
-def write_section(text: str) -> None:
+def workflow_steps(link: Path, data_dir: Path, n: int, seconds: float) -> list[dict]:
+    """The README's emulator workflow: ``n`` homed 1 rad strain-feedback steps on a real
+    server over the serial backend at 1 kHz; one row per run."""
+    rows: list[dict] = []
+    with EmulatorProcess(link, rate_hz=1000) as emu:
+        server = start_server(
+            data_dir,
+            backend="serial",
+            backend_options=json.dumps({"port": str(emu.link)}),
+            rate_hz="1000",
+            viser="false",
+            lease_ttl_s="3600",
+        )
+        try:
+            with httpx.Client(base_url=server.url, timeout=30.0) as c:
+                r = c.post("/api/lease", json={"name": "bench_serial"})
+                r.raise_for_status()
+                c.headers["Authorization"] = f"Bearer {r.json()['token']}"
+                c.put("/api/controller", json={"name": "strain_feedback"}).raise_for_status()
+                c.put("/api/reference", json={"kind": "step", "amplitude": 1.0})
+                link_before = c.get("/api/state").json()["backend"]["link_stats"]
+                for k in range(n):
+                    state = c.get("/api/state").json()
+                    if state["mode"] in ("FAULT", "ESTOP"):
+                        c.post("/api/reset", json={}).raise_for_status()
+                    r = c.post("/api/run", json={"duration_s": seconds})
+                    if r.status_code != 200:  # homing refused or faulted
+                        body = r.json()
+                        rows.append({"k": k, "ok": False, "reason": body.get("message")})
+                        print(rows[-1], flush=True)
+                        continue
+                    run_id = r.json()["run_id"]
+                    meta = wait_run_closed(c, run_id, timeout=seconds + 60.0)
+                    state = c.get("/api/state").json()
+                    link = state["backend"]["link_stats"]
+                    run = state["run"]
+                    rows.append(
+                        {
+                            "k": k,
+                            "ok": meta["end_reason"] == "run complete",
+                            "reason": meta["end_reason"],
+                            "cycles": round(seconds * 1000),
+                            "stale": run.get("stale_cycles", 0),
+                            "stale_max_ms": 1e3 * run.get("stale_max_s", 0.0),
+                            "lost": link["lost"] - link_before["lost"],
+                            "late": link["late"] - link_before["late"],
+                            "repeated": link["repeated_reads"] - link_before["repeated_reads"],
+                            "age_max_ms": 1e3 * link["age_max_s"],
+                            "overruns": meta["loop_timing"]["overruns"],
+                            # [s] into the run when it faulted (None: it did not)
+                            "fault_at_s": next(
+                                (f["t"] - (meta.get("t0_s") or 0.0) for f in meta["faults"]),
+                                None,
+                            ),
+                        }
+                    )
+                    link_before = link
+                    print(rows[-1], flush=True)
+        finally:
+            server.stop()
+    return rows
+
+
+def process_steps(link: Path, n: int, seconds: float, timing_off: bool) -> list[dict]:
+    """The same steps on ``LoopProcess`` over the serial backend (no server)."""
+    rows: list[dict] = []
+    limits = None
+    if timing_off:
+        off = 10**9
+        limits = SafetyLimits(
+            max_stall_s=math.inf, max_consecutive_overruns=off, max_overruns_per_second=off
+        )
+    with EmulatorProcess(link, rate_hz=1000) as emu:
+        loop = LoopProcess(
+            functools.partial(make_backend, "serial", port=str(emu.link)),
+            rate_hz=1000.0,
+            spin_s=3e-4,
+            isolate_cpu=True,
+            limits=limits,
+        )
+        try:
+            loop.set_controller("strain_feedback", {})
+            loop.set_reference({"kind": "step", "amplitude": 1.0})
+            link_before = loop.status().backend["link_stats"]
+            for k in range(n):
+                if loop.status().mode in ("FAULT", "ESTOP"):
+                    loop.reset()
+                homed = loop.home()
+                if homed["mode"] != "IDLE":
+                    rows.append({"k": k, "ok": False, "reason": f"homing: {homed['reason']}"})
+                    print(rows[-1], flush=True)
+                    continue
+                loop.run(duration_s=seconds)
+                deadline = time.monotonic() + seconds + 30.0
+                while loop.status().mode == "RUNNING" and time.monotonic() < deadline:
+                    time.sleep(0.05)  # polling interval, bounded by the deadline
+                st = loop.status()
+                link = st.backend["link_stats"]
+                ended = [tr for tr in st.transitions if tr["from"] == "RUNNING"]
+                rows.append(
+                    {
+                        "k": k,
+                        "ok": bool(ended) and ended[-1]["reason"] == "run complete",
+                        "reason": ended[-1]["reason"] if ended else st.reason,
+                        "cycles": round(seconds * 1000),
+                        "stale": st.run.get("stale_cycles", 0),
+                        "stale_max_ms": 1e3 * st.run.get("stale_max_s", 0.0),
+                        "lost": link["lost"] - link_before["lost"],
+                        "late": link["late"] - link_before["late"],
+                        "repeated": link["repeated_reads"] - link_before["repeated_reads"],
+                        "age_max_ms": 1e3 * link["age_max_s"],
+                        "overruns": st.timing["overruns"],
+                    }
+                )
+                link_before = link
+                print(rows[-1], flush=True)
+        finally:
+            loop.shutdown()
+    return rows
+
+
+def workflow_report(
+    rows: list[dict], seconds: float, how: str = "", timing_off: bool = False
+) -> str:
+    done = sum(r["ok"] for r in rows)
+    ran = [r for r in rows if "stale" in r]
+    load = os.getloadavg()
+    stale = sum(r["stale"] for r in ran)
+    cycles = sum(r["cycles"] for r in ran)
+    worst = max((r["stale_max_ms"] for r in ran), default=0.0)
+    bound_ms = SafetyLimits().max_stale_s * 1e3
+    stall = "stall and overrun limits off, the rest shipped" if timing_off else "shipped limits"
+    flags = (" --loop-process" if how else "") + (" --timing-limits-off" if timing_off else "")
+    lines = [
+        f"{WORKFLOW_SECTION}{how}",
+        "",
+        f"`bench/bench_serial.py --steps {len(rows)}{flags}`: the README's "
+        "emulator workflow (emulator process at 1 kHz, "
+        f"{'loop process alone' if how else 'real server on `--backend serial`, loop process'}, "
+        f"{stall}), "
+        f"strain feedback, {len(rows)} × {'`home()` + `run()`' if how else '`POST /api/run`'} of a "
+        f"1 rad step for {seconds:g} s "
+        f"(homing first), Python {platform.python_version()}, {os.cpu_count()} CPUs, "
+        f"{time.strftime('%Y-%m-%d')}; load average at the end {load[0]:.1f} / {load[1]:.1f} / "
+        f"{load[2]:.1f}.",
+        "",
+        f"**{done} of {len(rows)} runs complete.** Cycles without a fresh reading, ridden "
+        f"through: {stale} of {cycles} ({100 * stale / max(cycles, 1):.2f} %); the longest "
+        f"spell {worst:.0f} ms (bound {bound_ms:g} ms).",
+        "",
+        f"Over the runs that ran: {sum(r['lost'] for r in ran)} frames lost, "
+        f"{sum(r['late'] for r in ran)} late, {sum(r['repeated'] for r in ran)} repeated reads, "
+        f"newest-sample age at most {max((r['age_max_ms'] for r in ran), default=0.0):.1f} ms.",
+        "",
+    ]
+    # The other runs grouped by how they ended (reason up to its long contention note).
+    groups: dict[str, list[tuple[int, int]]] = {}
+    for r in rows:
+        if not r["ok"]:
+            reason = str(r["reason"]).split(": likely")[0]
+            found = re.search(r"(\d+) ms", reason)
+            key = re.sub(r"\d+ ms", "N ms", reason)
+            groups.setdefault(key, []).append((r["k"] + 1, int(found[1]) if found else 0))
+    if any("loop stalled" in key or "overruns" in key for key in groups):
+        lines += [
+            'A "loop stalled" or overrun end is the loaded machine\'s (the loop process had '
+            "no CPU of its own), not the link's: `--loop-process --timing-limits-off` separates "
+            "the two. Before the ride-through (issue 26) every homing and run ended in FAULT "
+            '"unusable measurement (status 17)" within a second, on an idle machine too.',
+            "",
+        ]
+    if groups:
+        lines += ["| ended | runs | N |", "|---|---|---|"]
+        for key, runs in groups.items():
+            ms = sorted(v for _, v in runs)
+            span = f"{ms[0]}–{ms[-1]}" if "N ms" in key else ""
+            lines.append(f"| {key} | {len(runs)}: {', '.join(str(k) for k, _ in runs)} | {span} |")
+        lines.append("")
+    return "\n".join(lines + [""])
+
+
+def write_section(text: str, section: str = SECTION) -> None:
     old = RESULTS.read_text() if RESULTS.exists() else "# Benchmark results\n"
-    if SECTION in old:
-        head, _, rest = old.partition(SECTION)
+    if section + "\n" in old:  # the heading line itself ("## Serial workflow" is a prefix)
+        head, _, rest = old.partition(section + "\n")
         nxt = rest.find("\n## ")
         tail = rest[nxt + 1 :] if nxt >= 0 else ""
         new = head + text + ("\n" + tail if tail else "")
@@ -198,7 +398,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--no-fifo", action="store_true", help="skip the SCHED_FIFO run of the loop thread"
     )
+    ap.add_argument("--steps", type=int, default=0, help="run the workflow benchmark instead")
+    ap.add_argument("--step-seconds", type=float, default=3.0, help="duration of each step [s]")
+    ap.add_argument("--loop-process", action="store_true", help="steps without the server")
+    ap.add_argument(
+        "--timing-limits-off", action="store_true", help="--loop-process: no stall/overrun FAULT"
+    )
     args = ap.parse_args(argv)
+    if args.steps:
+        with tempfile.TemporaryDirectory() as tmp:
+            link = Path(tmp) / "flexlink-L"
+            if args.loop_process:
+                rows = process_steps(link, args.steps, args.step_seconds, args.timing_limits_off)
+            else:
+                rows = workflow_steps(link, Path(tmp) / "data", args.steps, args.step_seconds)
+        how = " (loop process alone)" if args.loop_process else ""
+        if args.timing_limits_off:
+            how += ", timing limits off"
+        text = workflow_report(rows, args.step_seconds, how, args.timing_limits_off)
+        print(text)
+        if args.write_results:
+            write_section(text, WORKFLOW_SECTION + how)
+        return 0 if all(r["ok"] for r in rows) else 1
     with tempfile.TemporaryDirectory() as tmp:
         link = Path(tmp) / "flexlink-bench"
         rt_lock = round_trips(link, "lockstep", 1000, args.round_trips)

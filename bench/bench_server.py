@@ -65,7 +65,7 @@ def start_server(data_dir: Path, stream_hz: float) -> tuple[subprocess.Popen[byt
     }
     log = open(data_dir / "server.log", "ab")  # noqa: SIM115 - as long as the process
     proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "tests/server/serve_fd.py"), str(sock.fileno())],
+        [sys.executable, str(ROOT / "devkit/serve_fd.py"), str(sock.fileno())],
         pass_fds=(sock.fileno(),),
         env=env,
         stdout=log,

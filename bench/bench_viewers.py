@@ -34,7 +34,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))  # the scripted viewer's wire format
 
 SCENE_HZ = 30.0  # samples per second handed to the scene (Settings.scene_hz default)
 
@@ -42,7 +41,8 @@ SCENE_HZ = 30.0  # samples per second handed to the scene (Settings.scene_hz def
 # --- the viewers' process ----------------------------------------------------------------------
 async def _viewer(url: str, protocol: str, stop_at: float, start_at: float, out: dict) -> None:
     import websockets
-    from viz_viewers import CAMERA_HELLO  # imported before the clock starts (viewers_child)
+
+    from devkit.viewers import CAMERA_HELLO  # imported before the clock starts (viewers_child)
 
     async with websockets.connect(
         url, subprotocols=[websockets.Subprotocol(protocol)], max_size=None, compression=None
@@ -79,7 +79,7 @@ async def _viewers(url: str, protocol: str, n: int, warmup: float, seconds: floa
 
 
 def viewers_child(url: str, protocol: str, n: int, warmup: float, seconds: float) -> None:
-    import viz_viewers  # noqa: F401 - the imports take seconds on a loaded VM: before the clock
+    import devkit.viewers  # noqa: F401 - the imports take seconds on a loaded VM: before the clock
 
     outs = asyncio.run(_viewers(url, protocol, n, warmup, seconds))
     print(json.dumps(outs), flush=True)
@@ -170,12 +170,12 @@ def measure(
 
 def run(counts: list[int], seconds: float, relay: bool, apart: bool) -> list[dict]:
     import viser
-    from viz_viewers import relay_server
 
     from controlcore.model import FlexLinkModel
     from controlcore.params import FlexLinkParams
     from controlcore.ring import SampleRing
     from controlcore.signals import SampleLayout
+    from devkit.viewers import relay_server
     from server.viz import BeamScene, RingRef, SceneColumns, SceneProcess
 
     protocol = f"viser-v{viser.__version__}"

@@ -29,6 +29,7 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
+from threadpoolctl import threadpool_limits
 
 from .analysis import json_ready, run_metrics
 from .controllers.choice import ControllerChoice
@@ -201,13 +202,15 @@ def run_experiment(
     refuses the controller or the reference.
     """
     s = spec if isinstance(spec, ExperimentSpec) else ExperimentSpec.model_validate(spec)
-    if engine == "loop":
-        result = _run_loop(s, progress)
-    elif engine == "fast":
-        result = _run_fast(s)
-    else:
+    if engine not in ("loop", "fast"):
         raise ValueError(f"engine must be 'loop' or 'fast', got {engine!r}")
-    result.metrics = run_metrics(result)
+    # One BLAS thread, whatever the process: OpenBLAS sizes its pool from the CPUs a process
+    # may use, and a threaded product sums in another order, so the CLI, the server's worker
+    # (kept off the loop's CPU) and a script would differ in the last bits. The matrices here
+    # are a few dozen states across: a second thread buys nothing.
+    with threadpool_limits(limits=1, user_api="blas"):
+        result = _run_loop(s, progress) if engine == "loop" else _run_fast(s)
+        result.metrics = run_metrics(result)
     return result
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import logging
 import math
 import threading
 import time
@@ -32,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from . import realtime
 from .backend import Backend, BackendState
 from .controllers.base import Controller
 from .estimation import Estimator
@@ -42,6 +44,7 @@ from .loop_commands import (
     build_reference,
     command_error,
     design_model,
+    design_params,
     follows_the_controller,
 )
 from .loop_handle import LoopStatus
@@ -50,14 +53,17 @@ from .model import FlexLinkModel
 from .references import Reference
 from .ring import SampleRing
 from .safety import Mode, SafetyLimits, Supervisor
-from .signals import Measurement, Reading, RefSample, SampleSchema
+from .signals import DeviceStatus, Measurement, Reading, RefSample, SampleSchema
 
 # The command builders live in loop_commands; LoopCommandError and design_model are
 # re-exported from here (their users import them from controlcore.loop).
 __all__ = ["ControlLoop", "LoopCommandError", "design_model"]
 
+log = logging.getLogger("flexlab.loop")
+
 _DEFAULT_CONTROLLER: dict[str, Any] = {"name": "joint_pd", "gains": {}}
-_DEFAULT_REFERENCE: dict[str, Any] = {"kind": "step", "amplitude": 0.0}
+# The paper's headline move (its Fig. 9): a fresh console's first Run does what the tour says.
+_DEFAULT_REFERENCE: dict[str, Any] = {"kind": "step", "amplitude": 1.57}
 
 
 class ControlLoop:
@@ -80,8 +86,9 @@ class ControlLoop:
         Real-time mode: spin (instead of sleeping) for the last ``spin_s`` seconds before each
         deadline. 0 in a process shared with other Python threads; ~3e-4 in a loop process.
     estop_flag:
-        Optional shared flag (``.value``) checked at the top of every cycle: a nonzero value
-        e-stops in that cycle without going through the command queue.
+        Optional ``controlcore.estop_latch.EstopLatch`` checked at the top of every cycle: a
+        press e-stops in that cycle without going through the command queue, and the cycle
+        acknowledges it once its row (torque 0) is published.
     max_stall_s:
         Overrides ``limits.max_stall_s`` [s] (keeping the other limits), e.g. from a setting.
     """
@@ -110,6 +117,8 @@ class ControlLoop:
         self.virtual_time = virtual_time
         self.spin_s = float(spin_s)
         self._estop_flag = estop_flag
+        self._estop_press = 0  # a latch press applied in this cycle, acknowledged after publish
+        self._cycle_started = 0.0  # [s, monotonic] this cycle's start, stamped into the latch
         # Held by the real-time thread for its whole life (controlcore.lifeline): a waiter in
         # another process learns of the thread's death within microseconds.
         self._lifeline = lifeline
@@ -129,6 +138,8 @@ class ControlLoop:
         if max_stall_s is not None:
             self.limits = dataclasses.replace(self.limits, max_stall_s=max_stall_s)
         self.supervisor = Supervisor(self.limits, dt=self.dt)
+        # A stall or overrun FAULT names the likely cause: the load and steal it measured.
+        self.supervisor.explain_lateness = realtime.contention_note
         self._stats = LoopStats(shared=shared_ring)
         self._row = np.zeros(self.schema.width)
         self._col = _Columns(self.schema)
@@ -143,7 +154,9 @@ class ControlLoop:
         self._last_torque = 0.0
         self._last_ref = RefSample()
         self._last_reading_t: float | None = None
-        self._same_reading = 0
+        self._same_reading = 0  # cycles in a row without a fresh reading
+        # ... and in the current run: the run's id, its count, its longest spell [s]
+        self._run_stale: dict[str, Any] = {"run_id": 0, "stale_cycles": 0, "stale_max_s": 0.0}
         self._run: dict[str, Any] = {
             "id": 0,
             "start_seq": 0,
@@ -154,7 +167,9 @@ class ControlLoop:
         self._backend_error = ""
         self._homing: HomingMove | None = None  # set while a homing move runs
         ctrl_spec = controller or _DEFAULT_CONTROLLER
-        self._controller = self._build_controller(ctrl_spec["name"], ctrl_spec.get("gains", {}))
+        self._controller = self._build_controller(
+            ctrl_spec["name"], ctrl_spec.get("gains", {}), ctrl_spec.get("design_delay_s")
+        )
         self._controller_spec = self._spec_of(self._controller)
         self._reference, self._reference_spec = self._build_reference(
             reference or _DEFAULT_REFERENCE
@@ -171,8 +186,10 @@ class ControlLoop:
         """The backend's known command-to-torque delay [s], handed to every controller."""
         return self.backend.capabilities.transport_delay_s
 
-    def _build_controller(self, name: str, gains: dict[str, Any]) -> Controller:
-        return self._designs.build(name, gains)
+    def _build_controller(
+        self, name: str, gains: dict[str, Any], design_delay_s: float | None = None
+    ) -> Controller:
+        return self._designs.build(name, gains, design_delay_s)
 
     @staticmethod
     def _spec_of(ctrl: Controller) -> dict[str, Any]:
@@ -291,11 +308,16 @@ class ControlLoop:
             raise LoopCommandError("conflict", "already running")
         if sup.mode in (Mode.FAULT, Mode.ESTOP):
             raise LoopCommandError("conflict", f"in {sup.mode.name} ({sup.reason}); reset first")
+        began = time.monotonic()
         try:
             self.backend.activate()
         except Exception as exc:
             sup.fault(self._t, f"backend: {exc}")
             raise LoopCommandError("conflict", f"backend cannot activate: {exc}") from exc
+        if self._deadline is not None:
+            # Activating is no stall: the amplifier comes up at 0 N·m and nothing was held.
+            # (A serial board's ENABLE round trip alone took over 5 ms on a loaded machine.)
+            self._deadline += time.monotonic() - began
         return sup
 
     def stop(self) -> dict[str, Any]:
@@ -323,9 +345,24 @@ class ControlLoop:
             self.supervisor.estop(self._t, "emergency stop (loop unresponsive)")
             try:
                 self.backend.deactivate()
-            except Exception:  # noqa: BLE001 - the device watchdog covers a dead link
-                pass
+            except Exception as exc:  # noqa: BLE001 - the device watchdog covers a dead link
+                self._backend_error = f"deactivate after e-stop: {type(exc).__name__}: {exc}"
+                log.error(
+                    "emergency stop: the loop did not answer and the backend could not be "
+                    "deactivated (%s); the device's watchdog must zero the output",
+                    self._backend_error,
+                )
             return {"mode": "ESTOP"}
+
+    def fault(self, reason: str) -> dict[str, Any]:
+        """FAULT now with ``reason`` (torque 0 from the next cycle on), from any thread."""
+
+        def apply() -> dict[str, Any]:
+            self.supervisor.fault(self._t, reason)
+            self._leave_running()
+            return {"mode": self.supervisor.mode.name}
+
+        return self._submit(apply, timeout_s=0.5)
 
     def reset(self, rig: bool = False) -> dict[str, Any]:
         """FAULT/ESTOP → IDLE; reconfigures a backend that is in ERROR.
@@ -443,7 +480,7 @@ class ControlLoop:
                 backend.configure()
             if backend.capabilities.n_gauges != self.schema.n_gauges:
                 raise LoopCommandError("invalid", "the new backend has another number of gauges")
-            model = FlexLinkModel(backend.params or self.model.params, self.model.n_modes)
+            model = FlexLinkModel(design_params(backend) or self.model.params, self.model.n_modes)
             estimator = Estimator(model, self.dt)
             designs = ControllerDesigns(model, self.dt, backend.capabilities.transport_delay_s)
             controller = designs.build(
@@ -472,7 +509,13 @@ class ControlLoop:
 
     # --- status (any thread) -------------------------------------------------------------
     def run_info(self) -> dict[str, Any]:
-        return {k: v for k, v in self._run.items() if k != "t0"}
+        """The run's ids and bounds, and its cycles without a fresh reading (ridden through)."""
+        info = {k: v for k, v in self._run.items() if k != "t0"}
+        stale = self._run_stale
+        same = stale["run_id"] == info["id"]
+        info["stale_cycles"] = stale["stale_cycles"] if same else 0
+        info["stale_max_s"] = stale["stale_max_s"] if same else 0.0
+        return info
 
     @property
     def stats_shm_name(self) -> str | None:
@@ -508,7 +551,7 @@ class ControlLoop:
             timing=self._stats.summary(self.rate_hz) if timing else {},
             transitions=[tr.to_dict() for tr in list(sup.transitions)],
             run=self.run_info(),
-            backend={**self.backend.capabilities.to_dict(), "state": self.backend.state.value},
+            backend=self._backend_view(),
             backend_error=self._backend_error,
             limits=self.limits.to_dict(),
             t=self._t,
@@ -516,6 +559,22 @@ class ControlLoop:
             realtime_factor=self._stats.realtime_factor(self.dt) if timing else 0.0,
             thermal_load=sup.thermal.load,
         )
+
+    def status_version(self) -> tuple[bool, int]:
+        """Changes whenever the status can have (a command applied, a transition, a death)."""
+        return self.alive, self._commands_applied + self.supervisor.transition_count
+
+    def quick_status(self) -> LoopStatus:
+        """The status without timing (this loop's status never waits)."""
+        return self.status(timing=False)
+
+    def _backend_view(self) -> dict[str, Any]:
+        """Capabilities and state, and a serial link's counters (lost, late, stale reads...)."""
+        view = {**self.backend.capabilities.to_dict(), "state": self.backend.state.value}
+        link = getattr(self.backend, "link_stats", None)
+        if isinstance(link, dict):
+            view["link_stats"] = link
+        return view
 
     @property
     def mode(self) -> Mode:
@@ -529,6 +588,7 @@ class ControlLoop:
     def _cycle(self, period_error: float) -> None:
         """One cycle at loop time self._t. Real-time path."""
         started = time.perf_counter()
+        self._cycle_started = time.monotonic() if self._estop_flag is not None else 0.0
         self._take_commands()
         reading = self._read()
         m = self._estimate(reading)
@@ -540,9 +600,11 @@ class ControlLoop:
     def _take_commands(self) -> None:
         """The out-of-band e-stop flag, then queued commands (each only swaps references)."""
         flag = self._estop_flag
-        if flag is not None and flag.value:
-            flag.value = 0  # set by another process without waiting for a command slot
-            self.supervisor.estop(self._t, "emergency stop")
+        if flag is not None:
+            press = flag.pending()  # pressed by another process, without a command slot
+            if press:
+                self.supervisor.estop(self._t, "emergency stop")
+                self._estop_press = press
         while self._commands:
             apply, box = self._commands.popleft()
             try:
@@ -572,13 +634,44 @@ class ControlLoop:
             return m
         m = self.estimator.update(reading)
         if reading.t == self._last_reading_t:
+            # No fresh sample this cycle (a late or lost frame): ridden through, since the
+            # estimator and the observer work on each reading's own timestamp; counted.
             self._same_reading += 1
-            if self._same_reading > self.limits.stale_periods:
-                m.valid = False
+            self._count_stale()
         else:
             self._same_reading = 0
         self._last_reading_t = reading.t
+        age_s = self._same_reading * self.dt
+        too_old = age_s > self.limits.max_stale_s + 1e-12
+        if too_old or reading.status & DeviceStatus.STALE:
+            m.valid = False
+            m.status |= DeviceStatus.STALE
+            if self.supervisor.mode is Mode.RUNNING:
+                self.supervisor.fault(self._t, self._stale_reason(age_s, too_old, reading))
         return m
+
+    def _stale_reason(self, age_s: float, too_old: bool, reading: Reading) -> str:
+        if too_old:
+            return (
+                f"stale measurement: no fresh reading for {age_s * 1e3:.0f} ms "
+                f"(bound {self.limits.max_stale_s * 1e3:g} ms, SafetyLimits.max_stale_s)"
+            )
+        bound = self.backend.capabilities.extra.get("stale_after_s")
+        within = f" within {bound * 1e3:g} ms" if isinstance(bound, int | float) else ""
+        status = int(reading.status)
+        return f"stale measurement: the rig had no fresh sample{within} (status {status})"
+
+    def _count_stale(self) -> None:
+        """Count a cycle of the run without a fresh reading (LoopStats counts them all)."""
+        if self.supervisor.mode is not Mode.RUNNING or self._homing is not None:
+            return
+        run = self._run_stale
+        if run["run_id"] != self._run["id"]:
+            run.update(run_id=self._run["id"], stale_cycles=0, stale_max_s=0.0)
+        run["stale_cycles"] += 1
+        age_s = self._same_reading * self.dt
+        if age_s > run["stale_max_s"]:
+            run["stale_max_s"] = age_s
 
     def _control(self, m: Measurement) -> tuple[RefSample, float]:
         """The reference at run time and the controller's torque (0 unless RUNNING)."""
@@ -617,7 +710,12 @@ class ControlLoop:
         if self._deadline is not None:
             sup.check_stall(t, time.monotonic() - self._deadline)
         torque = sup.check(t, m, wanted)
-        sup.observe(t, wanted, torque, ref)
+        # The slow-divergence check needs a law that tracks the reference. Not homing: it may
+        # start on an arm still coasting after a fault or an e-stop, whose error from the
+        # homing path then grows for a while by design; the move is torque-limited and has
+        # its own timeout. Not an open-loop law either: it ignores the reference.
+        tracking = self._homing is None and self._controller.follows_reference
+        sup.observe(t, wanted, torque, ref, tracking=tracking)
         return torque if sup.mode is Mode.RUNNING else 0.0
 
     def _write(self, torque: float) -> float:
@@ -679,8 +777,16 @@ class ControlLoop:
     def _account(self, exec_time: float, period_error: float, overran: bool, start: float) -> None:
         """After publishing: timing statistics and the overrun rules."""
         version = self._commands_applied + self.supervisor.transition_count
-        self._stats.record(period_error, exec_time, overran, version, start)
+        self._stats.record(period_error, exec_time, overran, version, start, self._same_reading)
         self.supervisor.record_cycle(self._t, overran)
+        flag = self._estop_flag
+        if flag is not None:
+            # After the row (ESTOP, torque 0) and the status version are out: a presser that
+            # sees the acknowledgement and asks for the status finds the ESTOP in it.
+            if self._estop_press:
+                flag.acknowledge(self._estop_press, self.ring.seq - 1)
+                self._estop_press = 0
+            flag.beat(self._cycle_started, int(self.supervisor.mode))
 
     # --- virtual time --------------------------------------------------------------------
     def run_for(self, seconds: float) -> None:

@@ -29,6 +29,7 @@ __all__ = [
     "build_reference",
     "command_error",
     "design_model",
+    "design_params",
     "follows_the_controller",
 ]
 
@@ -53,15 +54,27 @@ def command_error(exc: Exception, prefix: str) -> LoopCommandError:
     return LoopCommandError("invalid", f"{prefix}: {exc}", prefix)
 
 
+def design_params(backend: Backend) -> FlexLinkParams | None:
+    """What the controllers assume of the rig: a sim rig's ``design_params`` (its truth unless
+    its ``design`` says otherwise), else the backend's own ``params`` (None: unknown)."""
+    return getattr(backend, "design_params", None) or backend.params
+
+
 def design_model(backend: Backend) -> FlexLinkModel:
-    """The model the estimator and controllers design on: the backend's own parameters (a sim
-    rig knows them) or the paper rig, with as many modes as the gauges can resolve (≤ 3)."""
-    params = backend.params or FlexLinkParams.paper()
+    """The model the estimator and controllers design on: ``design_params(backend)`` (a sim
+    rig's design, by default its own parameters) or the paper rig, with as many modes as the
+    gauges can resolve (≤ 3)."""
+    params = design_params(backend) or FlexLinkParams.paper()
     return FlexLinkModel(params, min(3, backend.capabilities.n_gauges))
 
 
 def build_controller(
-    model: FlexLinkModel, dt: float, name: str, gains: dict[str, Any], delay_s: float = 0.0
+    model: FlexLinkModel,
+    dt: float,
+    name: str,
+    gains: dict[str, Any],
+    delay_s: float = 0.0,
+    design_delay_s: float | None = None,
 ) -> Controller:
     """Validate and design a controller (slow: may solve Riccati equations). Not real time.
 
@@ -70,7 +83,7 @@ def build_controller(
     if not isinstance(gains, dict):
         raise LoopCommandError("invalid", "gains must be an object", "gains")
     try:
-        choice = ControllerChoice(name=name, gains=gains)
+        choice = ControllerChoice(name=name, gains=gains, design_delay_s=design_delay_s)
     except ValidationError as exc:
         first = exc.errors()[0]
         if tuple(first.get("loc", ())) == ("name",):
@@ -93,14 +106,22 @@ class ControllerDesigns:
             collections.OrderedDict()
         )
 
-    def build(self, name: str, gains: dict[str, Any]) -> Controller:
+    def build(
+        self, name: str, gains: dict[str, Any], design_delay_s: float | None = None
+    ) -> Controller:
+        """``design_delay_s`` [s]: the delay the controller assumes (None: the rig's)."""
         try:
-            key: tuple[str, str] | None = (str(name), json.dumps(gains, sort_keys=True))
+            key: tuple[str, str] | None = (
+                str(name),
+                json.dumps(gains, sort_keys=True) + f"|{design_delay_s!r}",
+            )
         except (TypeError, ValueError):
             key = None  # not JSON: let validation name the problem, keep nothing
         proto = self._protos.get(key) if key is not None else None
         if proto is None:
-            proto = build_controller(self.model, self.dt, name, gains, self.delay_s)
+            proto = build_controller(
+                self.model, self.dt, name, gains, self.delay_s, design_delay_s
+            )
             if key is not None:
                 self._protos[key] = proto
                 while len(self._protos) > self.size:

@@ -34,6 +34,8 @@ class LoopStatus:
     realtime_factor: loop seconds per wall second over the last second (1.0 keeps up).
     realtime: {"cpu": pinned CPU or None, "note": why not pinned}.
     thermal_load: the motor's I²t thermal state, 1.0 = trip level.
+    stalled: alive, but no cycle for a while (``cycle_age_s`` [s] since the newest began):
+    the process is stopped or starved; the other fields are as last known.
     """
 
     alive: bool
@@ -52,6 +54,8 @@ class LoopStatus:
     realtime_factor: float = 0.0
     realtime: dict[str, Any] = field(default_factory=dict)
     thermal_load: float = 0.0
+    stalled: bool = False
+    cycle_age_s: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -119,5 +123,9 @@ class LoopHandle(Protocol):
     def replace_backend(self, factory: Callable[[], Backend]) -> dict[str, Any]: ...
 
     def status(self) -> LoopStatus: ...
+
+    def quick_status(self) -> LoopStatus:
+        """Never waits (no lock, no command): for health checks."""
+        ...
 
     def shutdown(self) -> None: ...

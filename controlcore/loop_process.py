@@ -22,8 +22,10 @@ from __future__ import annotations
 import dataclasses
 import io
 import multiprocessing as mp
+import os
 import pickle
 import signal
+import sys
 import threading
 import time
 import traceback
@@ -34,6 +36,9 @@ from typing import Any
 from . import realtime
 from .backend import Backend
 from .controllers.base import Controller
+from .estop_latch import EstopLatch
+from .estop_listener import STALL_AFTER_S as LISTENER_STALL_AFTER_S
+from .estop_listener import EstopListener
 from .homing import describe, wait_for_end
 from .lifeline import Lifeline
 from .loop import ControlLoop
@@ -61,6 +66,12 @@ _CHILD_METHODS = frozenset(
 )
 _MODEL_TOKEN = "design-model"
 _THREAD_ENDED = 1 << 16  # not an exit code: the loop thread ended, its process had not
+#: No cycle started for this long [s] while the process lives: the loop is stalled (stopped,
+#: starved). 100 periods: far beyond any scheduling hiccup, far below a human's reaction.
+#: (One rule for the web tier's health and the listener's.)
+STALL_AFTER_S = LISTENER_STALL_AFTER_S
+_ESTOP_KILL_AFTER_S = 0.5  # [s] a press the loop has not applied by then is enforced by a kill
+_WEB_TIER_GONE = "the server (web tier) is gone: the run was stopped with torque 0"
 
 
 class _Pickler(pickle.Pickler):
@@ -112,28 +123,31 @@ def _child_main(
     backend_factory,
     loop_kwargs: dict[str, Any],
     cpu: int | None,
-    estop_flag: Any,
+    estop_latch: EstopLatch,
     lifeline: Lifeline,
 ) -> None:
     """The loop process: build backend + loop, then serve commands until told to stop."""
-    realtime.setup_loop_process(cpu)
+    achieved = realtime.setup_loop_process(cpu)
     try:
         backend = backend_factory()
         loop = ControlLoop(
-            backend, shared_ring=True, estop_flag=estop_flag, lifeline=lifeline, **loop_kwargs
+            backend, shared_ring=True, estop_flag=estop_latch, lifeline=lifeline, **loop_kwargs
         )
     except Exception as exc:  # noqa: BLE001 - reported to the parent
         conn.send(("fatal", f"{type(exc).__name__}: {exc}"))
         return
     realtime.freeze_heap()
     loop.start()  # returns once its thread holds the lifeline: "ready" includes it
-    conn.send(("ready", _ready_info(loop)))
+    conn.send(("ready", {**_ready_info(loop), "realtime": achieved}))
     try:
         while True:
             try:
                 data = conn.recv_bytes()
             except (EOFError, OSError):
-                break  # parent gone: leave the rig safe
+                # The server that drove this loop is gone (killed, crashed): nobody records
+                # the run or can reset it, so the rig is left safe at once, saying why.
+                _leave_safe(loop)
+                break
             req, method, args, kwargs = _Unpickler(data, loop.model).load()
             if method == "shutdown":
                 conn.send((req, "ok", None))
@@ -147,6 +161,32 @@ def _child_main(
     finally:
         loop.shutdown()
         loop.release_shared_memory()
+
+
+def _leave_safe(loop: ControlLoop) -> None:
+    """The parent is gone: FAULT (torque 0 from this cycle on), named in the log with what the
+    loop's own record (its ring) then shows; the caller shuts the loop down."""
+    was = loop.status(timing=False)
+    seq = loop.ring.seq
+    try:
+        loop.fault(_WEB_TIER_GONE)
+    except LoopCommandError:
+        pass  # the thread is gone: shutdown deactivates the backend from here
+    deadline = time.monotonic() + 0.1
+    while loop.ring.seq <= seq + 1 and time.monotonic() < deadline:
+        time.sleep(1e-3)  # bounded: the cycle after the fault's is at most a period away
+    row = loop.ring.latest()
+    ix = loop.schema.index
+    now = "no cycle ran" if row is None else (
+        f"mode {Mode(int(row[ix['mode']])).name}, torque {row[ix['torque']]:g} N m"
+    )
+    run = f", run {was.run.get('id')}" if was.mode == "RUNNING" else ""
+    print(
+        f"flexlab loop (pid {os.getpid()}): {_WEB_TIER_GONE} (was {was.mode}{run}; now {now}); "
+        "backend deactivated, loop process exiting",
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 def _serve(loop: ControlLoop, method: str, args: tuple, kwargs: dict[str, Any]) -> Any:
@@ -213,6 +253,9 @@ class LoopProcess:
         e.g. ``functools.partial(hw.make_backend, "sim", clock="realtime")``).
     start_timeout_s:
         How long to wait for the child to report ready.
+    estop_listen:
+        ``(host, port)``: also start the rig core's HTTP E-STOP listener there (port 0: any
+        free port; ``estop_listener.port`` says which). None: no listener.
     isolate_cpu:
         Give the loop a CPU no other FlexLink loop holds (``realtime.claim_cpu``): the child
         pins itself there (and raises its priority where allowed), and the calling thread —
@@ -228,6 +271,7 @@ class LoopProcess:
         *,
         start_timeout_s: float = 30.0,
         isolate_cpu: bool = False,
+        estop_listen: tuple[str, int] | None = None,
         **loop_kwargs: Any,
     ) -> None:
         loop_kwargs.setdefault("spin_s", 1.0 / loop_kwargs.get("rate_hz", 1000.0))
@@ -248,17 +292,43 @@ class LoopProcess:
         self._shm_names: tuple[str, ...] = ()
         self._unlinked = True
         self._request = 0
-        # E-stop bypasses the pipe: the child's loop checks this flag at every cycle start.
-        self._estop_flag = _CTX.Value("i", 0, lock=False)
+        # E-stop bypasses the pipe: the child's loop checks this latch at every cycle start.
+        self.latch = EstopLatch(_CTX)
+        self._estop_killed = False  # the death being noted was an e-stop's kill
         self._lifeline: Lifeline | None = None
         self._lost_at: float | None = None  # [s, monotonic] when the lifeline broke
         self._lost_exit: int | None = None  # how the child was ending at that moment
         self._stopping = False
         self._claim = realtime.claim_cpu() if isolate_cpu else realtime.CpuClaim(None, "off")
         self._undo_pin: Callable[[], None] = lambda: None
-        self._spawn()
-        if self._claim.cpu is not None:
-            self._undo_pin = realtime.keep_caller_off(self._claim.cpu)
+        if self._claim.keep_off:  # before any child starts: each inherits it
+            self._undo_pin = realtime.keep_caller_off(self._claim.keep_off)
+        # The rig core's own E-STOP door (controlcore.estop_listener), started first so that
+        # it imports while the loop process does.
+        self.estop_listener: EstopListener | None = None
+        if estop_listen is not None:
+            self.estop_listener = EstopListener(
+                _CTX,
+                self.latch,
+                *estop_listen,
+                kill_after_s=_ESTOP_KILL_AFTER_S,
+                avoid_cpu=self._claim.cpu,
+            )
+        try:
+            self._spawn()
+            if self.estop_listener is not None:
+                self.estop_listener.wait_ready(self._timeout)
+        except BaseException:
+            self._stop_listener()
+            if self._proc is not None:
+                self._proc.kill()
+            self._claim.release()
+            self._undo_pin()
+            raise
+
+    def _stop_listener(self) -> None:
+        if self.estop_listener is not None:
+            self.estop_listener.close()
 
     # --- child management ----------------------------------------------------------------
     def _spawn(self) -> None:
@@ -266,10 +336,11 @@ class LoopProcess:
         lifeline = Lifeline(_CTX)  # a new one per child: a broken lifeline stays broken
         proc = _CTX.Process(
             target=_child_main,
-            args=(child, self._factory, self._kwargs, self._claim.cpu, self._estop_flag, lifeline),
+            args=(child, self._factory, self._kwargs, self._claim.cpu, self.latch, lifeline),
             name="flexlab-loop",
             daemon=True,
         )
+        self.latch.settle()  # presses so far were answered by the Reset that led here
         with realtime.child_environment():
             proc.start()
         child.close()
@@ -282,6 +353,7 @@ class LoopProcess:
             raise RuntimeError(f"the control loop process failed to start: {info}")
         self._proc, self._conn = proc, parent
         self._lifeline, self._lost_at = lifeline, None
+        self._claim.loop = info.get("realtime", self._claim.loop)
         old = self.ring
         self.schema = SampleSchema(info["n_gauges"], info["n_modal"])
         self.ring = SampleRing.attach(info["shm_name"], info["capacity"], self.schema.width)
@@ -292,6 +364,8 @@ class LoopProcess:
             old_stats.close()
         self._status_cache = None
         self._dead_reason = ""
+        self._estop_killed = False
+        self.latch.serve(proc.pid)  # from now on the listener may kill it to enforce a press
         self._shm_names = (info["shm_name"], info["stats_shm_name"])
         self._unlinked = False
         self._adopt(info)
@@ -349,8 +423,11 @@ class LoopProcess:
         return True
 
     def _note_death(self) -> str:
-        """Once, when the child is found dead: name the death and publish a FAULT row."""
+        """Once, when the child is found dead: name the death and publish a FAULT row (an
+        ESTOP row when an E-STOP's kill was the death)."""
         if not self._dead_reason:
+            self.latch.unserved(self.pid)
+            self._estop_killed = self._estop_killed or self.latch.killed
             self._dead_reason = self._name_death()
             self._unlink_child_memory()
             ring = self.ring
@@ -360,7 +437,7 @@ class LoopProcess:
                 ix = self.schema.index
                 latest[ix["t"]] += self.dt
                 latest[ix["torque"]] = latest[ix["torque_requested"]] = 0.0
-                latest[ix["mode"]] = int(Mode.FAULT)
+                latest[ix["mode"]] = int(Mode.ESTOP if self._estop_killed else Mode.FAULT)
                 ring.append(latest)
         return self._dead_reason
 
@@ -372,6 +449,11 @@ class LoopProcess:
         else:
             exitcode = proc.exitcode if proc is not None else None
         reason = _death_reason(exitcode)
+        if self._estop_killed:
+            reason = (
+                f"emergency stop: the loop did not apply it within {_ESTOP_KILL_AFTER_S:g} s, "
+                f"so its process was killed to enforce it ({reason})"
+            )
         last = self._stats.latest_start() if self._stats is not None else None
         if self._lost_at is not None and last is not None:
             reason += f"; noticed {1e3 * (self._lost_at - last):.1f} ms after its last cycle"
@@ -471,24 +553,21 @@ class LoopProcess:
     def stop(self) -> dict[str, Any]:
         return self._call("stop")
 
-    def estop(self, timeout_s: float = 0.5) -> dict[str, Any]:
+    def estop(self, timeout_s: float = _ESTOP_KILL_AFTER_S) -> dict[str, Any]:
         """Always succeeds, without waiting behind other commands.
 
-        Raises the shared e-stop flag, which the loop applies at its next cycle start, and
-        waits for a sample in ESTOP. If none comes within ``timeout_s`` the child is killed
-        (the device's own watchdog then zeroes the output).
+        Presses the shared E-STOP latch (``controlcore.estop_latch``), which the loop applies
+        at its next cycle start, and waits for the loop to say it wrote the torque-0 row. If
+        it does not within ``timeout_s`` the child is killed (the device's own watchdog then
+        zeroes the output) and the death is recorded as this e-stop.
         """
         if not self.alive:
             return {"mode": "ESTOP", "loop": "not running"}
-        self._estop_flag.value = 1
-        mode_col = self.schema.index["mode"]
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            row = self.ring.latest() if self.ring is not None else None
-            if row is not None and int(row[mode_col]) == int(Mode.ESTOP):
-                return {"mode": "ESTOP"}
-            time.sleep(2e-4)  # bounded poll of shared memory, a fraction of a loop period
-        self.kill("emergency stop: loop process unresponsive, killed")
+        press = self.latch.wait(self.latch.press(), timeout_s)
+        if press.applied:
+            return {"mode": "ESTOP"}
+        self.latch.mark_killed()
+        self.kill("")
         return {"mode": "ESTOP", "killed": True}
 
     def reset(self, rig: bool = False) -> dict[str, Any]:
@@ -542,6 +621,10 @@ class LoopProcess:
         # version (commands applied + transitions, published every cycle) says it changed.
         version = stats.version() if stats is not None else -1
         cached = self._status_cache
+        stalled_s = self.cycle_age_s()
+        if stalled_s > STALL_AFTER_S:
+            # A stalled child cannot answer either: say so at once, never wait on the pipe.
+            return dataclasses.replace(self.quick_status(), timing=timing)
         if cached is None or version < 0 or cached[0] != version:
             try:
                 cached = (version, self._call("status", timing=False, timeout_s=1.0))
@@ -557,6 +640,8 @@ class LoopProcess:
         latest = self.ring.latest() if self.ring is not None else None
         status = dataclasses.replace(
             cached[1],
+            stalled=False,
+            cycle_age_s=stalled_s,
             timing=timing,  # percentiles computed here, from the shared statistics
             realtime_factor=stats.realtime_factor(self.dt) if stats is not None else 0.0,
             realtime=self._claim.to_dict(),
@@ -565,14 +650,59 @@ class LoopProcess:
         self._last_status = status
         return status
 
+    def status_version(self) -> tuple[bool, int]:
+        """Changes whenever the status can have (a command applied, a transition, a death):
+        shared memory only, so a cache of the status can check it for free."""
+        stats = self._stats
+        return self.alive, stats.version() if stats is not None else -1
+
+    def cycle_age_s(self) -> float:
+        """[s] since the newest cycle started (shared memory; 0 before the first)."""
+        stats = self._stats
+        last = stats.latest_start() if stats is not None else None
+        return 0.0 if last is None else max(0.0, time.monotonic() - last)
+
+    def quick_status(self) -> LoopStatus:
+        """Without asking the child or taking any lock (for health): alive, the mode of the
+        newest row, whether the loop is stalled; the rest as last known."""
+        last = self._last_status or LoopStatus(alive=True, mode="IDLE", reason="")
+        if not self.alive:
+            reason = self._note_death()  # once; no lock, no wait
+            mode = "ESTOP" if self._estop_killed else "FAULT"
+            return dataclasses.replace(last, alive=False, mode=mode, reason=reason)
+        age = self.cycle_age_s()
+        ring = self.ring
+        row = ring.latest() if ring is not None else None
+        mode = last.mode if row is None else Mode(int(row[self.schema.index["mode"]])).name
+        reason = last.reason if mode == last.mode else ""
+        stalled = age > STALL_AFTER_S
+        if stalled:  # the mode is as last published; the reason says why nothing moves
+            reason = f"the control loop is stalled: no cycle for {age:.2f} s" + (
+                f" (last: {reason})" if reason else ""
+            )
+        return dataclasses.replace(
+            last,
+            mode=mode,
+            reason=reason,
+            stalled=stalled,
+            cycle_age_s=age,
+            realtime=self._claim.to_dict(),
+        )
+
+    def estop_url(self, host: str | None = None) -> str | None:
+        """Where to POST an E-STOP that bypasses the web tier (None: no listener)."""
+        listener = self.estop_listener
+        return listener.url(host) if listener is not None and listener.alive else None
+
     def _dead_status(self, timing: dict[str, float]) -> LoopStatus:
         """Same keys as a live status: FAULT, the death named, the rest as last seen."""
         reason = self._note_death()
-        last = self._last_status or LoopStatus(alive=False, mode="FAULT", reason=reason)
+        mode = "ESTOP" if self._estop_killed else "FAULT"
+        last = self._last_status or LoopStatus(alive=False, mode=mode, reason=reason)
         return dataclasses.replace(
             last,
             alive=False,
-            mode="FAULT",
+            mode=mode,
             reason=reason,
             timing=timing,
             realtime_factor=0.0,
@@ -580,15 +710,18 @@ class LoopProcess:
         )
 
     def kill(self, reason: str) -> None:
+        """SIGKILL the child; ``reason`` (if given) names the death instead of the signal."""
         if self._proc is not None and self._proc.is_alive():
             self._proc.kill()
             self._proc.join(2.0)
         self._note_death()
-        self._dead_reason = reason
+        if reason:
+            self._dead_reason = reason
 
     def shutdown(self) -> None:
         """Stop the child (it writes the safe command and closes the backend)."""
         if self._proc is None:
+            self._stop_listener()
             return
         self._stopping = True  # its loop thread's end is not a death
         try:
@@ -608,6 +741,8 @@ class LoopProcess:
         if self._stats is not None:
             self._stats.close()
             self._stats = None
+        self.latch.unserved()
+        self._stop_listener()
         self._claim.release()
         self._undo_pin()
 

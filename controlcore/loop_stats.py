@@ -20,28 +20,39 @@ class LoopStats:
     """Rolling timing statistics of the last cycles, one row per cycle in a ``SampleRing``.
 
     Row: (period error [s], execution time [s], cycles so far, overruns so far, status
-    version = commands applied + supervisor transitions, cycle start [s, monotonic]). The
+    version = commands applied + supervisor transitions, cycle start [s, monotonic], cycles
+    without a fresh reading so far, such cycles in a row at this one). The
     version tells a reader whether the rest of the status can have changed without asking the
     loop. The loop writes; any thread — or, with ``shared=True``, any process — summarises, so
     a ``LoopProcess`` parent computes the percentiles itself instead of making the loop's
     process hold its GIL for them (over 60,000 cycles they take milliseconds).
     """
 
-    WIDTH = 6
+    WIDTH = 8
 
     def __init__(self, shared: bool = False, ring: SampleRing | None = None) -> None:
         self.ring = ring or SampleRing(_STATS_WINDOW + 8, self.WIDTH, shared=shared)
         self._row = np.zeros(self.WIDTH)
         self._overruns = 0
+        self._stale = 0
 
     @classmethod
     def attach(cls, shm_name: str) -> LoopStats:
         return cls(ring=SampleRing.attach(shm_name, _STATS_WINDOW + 8, cls.WIDTH))
 
     def record(
-        self, period_error: float, exec_time: float, overran: bool, version: int, start: float
+        self,
+        period_error: float,
+        exec_time: float,
+        overran: bool,
+        version: int,
+        start: float,
+        stale_in_a_row: int = 0,
     ) -> None:
+        """One cycle; ``stale_in_a_row``: cycles in a row (this one included) whose reading
+        was not fresh (0: fresh)."""
         self._overruns += overran
+        self._stale += stale_in_a_row > 0
         row = self._row
         row[0] = period_error
         row[1] = exec_time
@@ -49,6 +60,8 @@ class LoopStats:
         row[3] = self._overruns
         row[4] = version
         row[5] = start
+        row[6] = self._stale
+        row[7] = stale_in_a_row
         self.ring.append(row)
 
     def version(self) -> int:
@@ -67,6 +80,10 @@ class LoopStats:
             "rate_hz": rate_hz,
             "cycles": int(rows[-1, 2]) if len(rows) else cycles,
             "overruns": int(rows[-1, 3]) if len(rows) else 0,
+            # Cycles without a fresh reading (ridden through), and the longest such spell in
+            # the window [s]: late or lost frames of a serial link.
+            "stale_cycles": int(rows[-1, 6]) if len(rows) else 0,
+            "stale_max_s": float(rows[:, 7].max()) / rate_hz if len(rows) else 0.0,
         }
         for key, col in (("period_error", np.abs(rows[:, 0])), ("exec_time", rows[:, 1])):
             p50, p99, top = (

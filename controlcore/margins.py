@@ -17,9 +17,15 @@ Read from its eigenvalues λ:
   when the rig is faster than it assumes);
 - ``gain_margin``: the largest factor on the commanded torque with the loop stable
   (``gain_margin_low`` the smallest), the classical gain margin of the sampled loop;
-- ``first_flexible_mode``: (ω [rad/s], ζ) of the closed-loop pole pair that dominates the
-  reference → tip-deflection response above the rigid-body band: the mode a reference shaper
-  must cancel (``controlcore.shaping``).
+- ``stable_gain_ranges`` / ``stable_delay_ranges_s``: the intervals of gain factor and of
+  total delay [s] in which the loop is stable. An unstable loop does not hide its numbers:
+  the whole scan (gain 1e-3…100, delay 0…20 ms) is reported, and its margins above are read
+  from the interval nearest the operating point (the ``paper`` strain feedback at 1 ms:
+  stable for gain factors up to 0.36, so ``gain_margin`` 0.36 < 1 says "cut the torque to a
+  third"). A stable loop lists the interval it sits in;
+- ``first_flexible_mode``: (ω [rad/s], ζ) of the closed-loop pole pair the reference
+  excites most in the tip deflection inside the 8–40 Hz band (by step amplitude, not by
+  damping): the mode a reference shaper must cancel (``controlcore.shaping``).
 """
 
 from __future__ import annotations
@@ -42,6 +48,8 @@ __all__ = [
     "closed_loop",
     "closed_loop_mode",
     "first_flexible_mode",
+    "flexible_modes",
+    "FLEX_BAND_HZ",
     "spectral_radius",
 ]
 
@@ -54,6 +62,11 @@ MAX_DELAY_S = 0.02
 MAX_GAIN = 100.0
 #: Below this frequency [rad/s] a closed-loop pole counts as rigid-body, not flexible.
 MIN_FLEX_OMEGA = 20.0
+#: [Hz] the band of residual tip vibration: a shaper's target mode lies here, and
+#: ``controlcore.shaping.residual_vibration`` measures in it.
+FLEX_BAND_HZ = (8.0, 40.0)
+#: A pair more damped than this overshoots < 16 %: it does not ring, nothing to shape.
+MAX_RINGING_ZETA = 0.5
 
 
 @dataclass(frozen=True)
@@ -84,6 +97,9 @@ class Margins:
     gain_margin_low: float
     first_flexible_mode: tuple[float, float] | None  # (omega [rad/s], zeta [-])
     eigenvalues: ComplexArray = field(repr=False)
+    #: [(lo, hi)] gain factors / total delays [s] with the loop stable (module docstring)
+    stable_gain_ranges: tuple[tuple[float, float], ...] = ()
+    stable_delay_ranges_s: tuple[tuple[float, float], ...] = ()
 
     def to_dict(self) -> dict:
         """JSON-ready (eigenvalues as [re, im] pairs; inf as None)."""
@@ -104,6 +120,8 @@ class Margins:
             "first_flexible_mode": None
             if mode is None
             else {"omega_rad_s": mode[0], "zeta": mode[1], "frequency_hz": mode[0] / (2 * math.pi)},
+            "stable_gain_ranges": [[num(a), num(b)] for a, b in self.stable_gain_ranges],
+            "stable_delay_ranges_s": [[num(a), num(b)] for a, b in self.stable_delay_ranges_s],
             "eigenvalues": [[float(z.real), float(z.imag)] for z in self.eigenvalues],
         }
 
@@ -186,30 +204,91 @@ def _scan(stable_at, start: float, points: npt.ArrayLike) -> float:
     return prev
 
 
-def first_flexible_mode(loop: ClosedLoop) -> tuple[float, float] | None:
-    """(ω [rad/s], ζ) of the closed-loop pair that dominates θ_d → tip deflection.
+def flexible_modes(loop: ClosedLoop) -> list[tuple[float, float, float]]:
+    """Every oscillatory closed-loop pair as (ω [rad/s], ζ [-], step amplitude [m/rad]).
 
-    Poles z = e^{s·dt} with Im s > 0 and |s| above ``MIN_FLEX_OMEGA``; each weighed by its
-    residue in the reference-to-tip response (observer poles, which the reference barely
-    excites, drop out); the heaviest wins.
+    The amplitude is how much tip deflection a unit step of θ_d puts into that pair: the
+    step response is y[k] = y_∞ − Σᵢ rᵢ λᵢᵏ/(1 − λᵢ) with rᵢ the residue of θ_d → w(L) at λᵢ,
+    so a conjugate pair rings with amplitude 2|rᵢ/(1 − λᵢ)|. It says what the reference
+    excites; it does not grow as a pole nears the unit circle (a pair with ζ = 0.0005 and a
+    tiny residue stays small). Sorted by amplitude, largest first.
     """
     lam, V = np.linalg.eig(loop.A)
     left = np.linalg.solve(V, loop.B)
     res = (loop.C_tip @ V) * left
-    best, best_w = None, 0.0
+    out = []
     for z, r in zip(lam, res, strict=True):
-        if z.imag <= 0 or abs(z) == 0:
+        if z.imag <= 0 or abs(z) == 0 or abs(1.0 - z) < 1e-12:
             continue
         s = np.log(z) / loop.dt
-        w = abs(s)
-        zeta = -s.real / w
-        if w < MIN_FLEX_OMEGA or w > 0.8 * math.pi / loop.dt or zeta > 0.7:
-            continue  # rigid-body band, the Nyquist region, or a filter pole: not a beam mode
-        # |residue| scaled to the tip amplitude the pole can carry: r/(1−|z|) ~ area under it
-        weight = abs(r) / max(1e-12, 1.0 - min(abs(z), 1.0 - 1e-12))
-        if weight > best_w:
-            best, best_w = (float(w), float(zeta)), weight
-    return best
+        w = float(abs(s))
+        out.append((w, float(-s.real / w), float(2.0 * abs(r / (1.0 - z)))))
+    out.sort(key=lambda m: -m[2])
+    return out
+
+
+def _intervals(stable_at, points: FloatArray) -> list[tuple[float, float]]:
+    """The stable intervals of an increasing grid, each edge bisected between grid points."""
+    ok = [bool(stable_at(float(x))) for x in points]
+    out: list[tuple[float, float]] = []
+    start = None
+    for i, good in enumerate(ok):
+        if good and start is None:
+            start = float(points[0]) if i == 0 else _edge_up(stable_at, points[i - 1], points[i])
+        if not good and start is not None:
+            out.append((start, _edge(stable_at, float(points[i - 1]), float(points[i]))))
+            start = None
+    if start is not None:
+        out.append((start, float(points[-1])))
+    return out
+
+
+def _edge_up(stable_at, lo: float, hi: float, iters: int = 16) -> float:
+    """Bisect the edge between an unstable ``lo`` and a stable ``hi``; the first stable value."""
+    lo, hi = float(lo), float(hi)
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        if stable_at(mid):
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
+def _nearest(ranges: list[tuple[float, float]], x: float, log: bool = False):
+    """The interval closest to ``x`` (in log distance for gains), or None."""
+
+    def dist(r: tuple[float, float]) -> float:
+        lo, hi = r
+        if lo <= x <= hi:
+            return 0.0
+        if log:
+            return min(abs(math.log(max(lo, 1e-300) / x)), abs(math.log(hi / x)))
+        return min(abs(lo - x), abs(hi - x))
+
+    return min(ranges, key=dist) if ranges else None
+
+
+def first_flexible_mode(loop: ClosedLoop) -> tuple[float, float] | None:
+    """(ω [rad/s], ζ) of the closed-loop pair the reference excites most in the tip response.
+
+    Among the pairs of :func:`flexible_modes` inside the residual-vibration band
+    ``FLEX_BAND_HZ`` (8–40 Hz: above the rigid-body motion, below the light high modes that a
+    shaper on the first mode cannot touch) that ring (ζ ≤ ``MAX_RINGING_ZETA``), the one
+    with the largest step amplitude in the tip deflection. The choice is by what the
+    reference puts into the band, not by damping: the least-damped pair is usually a high
+    mode with a residue 10³ times smaller. Without a pair in the band: the largest ringing
+    pair above ``MIN_FLEX_OMEGA`` and below the Nyquist region.
+    """
+    lo, hi = (2.0 * math.pi * f for f in FLEX_BAND_HZ)
+    ringing = [
+        m
+        for m in flexible_modes(loop)
+        if MIN_FLEX_OMEGA <= m[0] <= 0.8 * math.pi / loop.dt and m[1] <= MAX_RINGING_ZETA
+    ]
+    in_band = [m for m in ringing if lo <= m[0] <= hi]
+    pick = (in_band or ringing or [None])[0]
+    return None if pick is None else (pick[0], pick[1])
 
 
 def margins(
@@ -258,8 +337,24 @@ def margins(
             d_max = math.inf
         if k_hi >= MAX_GAIN * (1 - 1e-9):
             k_hi = math.inf
+        gain_ranges = [(k_lo, k_hi)]
+        delay_ranges = [(d_min, d_max)]
     else:
-        d_max, d_min, k_hi, k_lo = 0.0, delay_s, 0.0, 1.0
+        # Unstable here: scan the whole range for where it would be stable, and read the
+        # margins from the interval nearest the operating point (none found: zeros).
+        gain_ranges = _intervals(gain_ok, np.geomspace(1e-3, MAX_GAIN, 97))
+        delay_ranges = _intervals(delay_ok, np.arange(0.0, MAX_DELAY_S + 1e-12, 0.5 * dt))
+        gain_ranges = [
+            (0.0 if lo <= 1.001e-3 else lo, math.inf if hi >= MAX_GAIN * (1 - 1e-9) else hi)
+            for lo, hi in gain_ranges
+        ]
+        delay_ranges = [
+            (lo, math.inf if hi >= MAX_DELAY_S - 1e-12 else hi) for lo, hi in delay_ranges
+        ]
+        near_k = _nearest(gain_ranges, 1.0, log=True)
+        near_d = _nearest(delay_ranges, delay_s)
+        k_lo, k_hi = near_k if near_k is not None else (0.0, 0.0)
+        d_min, d_max = near_d if near_d is not None else (0.0, 0.0)
     return Margins(
         rate_hz=float(rate_hz),
         delay_s=float(delay_s),
@@ -271,6 +366,8 @@ def margins(
         gain_margin_low=float(k_lo),
         first_flexible_mode=first_flexible_mode(loop),
         eigenvalues=lam,
+        stable_gain_ranges=tuple((float(a), float(b)) for a, b in gain_ranges),
+        stable_delay_ranges_s=tuple((float(a), float(b)) for a, b in delay_ranges),
     )
 
 

@@ -25,9 +25,10 @@ For the API and the web form, :data:`ReferenceSpec` is a pydantic discriminated 
 ``kind`` (the kinds: :data:`REFERENCE_KINDS`, the one list); each spec's ``.build()`` makes its
 reference, :func:`parse_reference_spec` validates a plain dict and :func:`make_reference` does
 both. Every spec has a ``shaper`` field (``controlcore.shaping.ShaperKind``: ``"none"``,
-``"zv"``, ``"zvd"``) that wraps the reference in an input shaper designed on the closed loop's
-first flexible mode when ``build`` is given the controller, else on the model's first system
-mode, or from ``shaper_frequency_hz`` and ``shaper_damping`` when given. This module imports
+``"zv"``, ``"zvd"``, and the robust ``"zvdd"`` and ``"ei"``) that wraps the reference in an
+input shaper designed on the closed loop's first flexible mode when ``build`` is given the
+controller, else on the model's first system mode, or from ``shaper_frequency_hz`` and
+``shaper_damping`` when given. This module imports
 ``controlcore.shaping``, never the other way round.
 """
 
@@ -537,7 +538,9 @@ class _SpecBase(BaseModel):
     offset: _Offset = 0.0
     start: _Start = 0.0
     shaper: ShaperKind = Field(
-        "none", description="input shaper from the model's first system mode: none, zv, zvd"
+        "none",
+        description="input shaper on the closed loop's first flexible mode: none, zv, zvd, "
+        "zvdd or ei (the last two tolerate a larger frequency error, e.g. an unknown payload)",
     )
     shaper_frequency_hz: float | None = Field(
         None,

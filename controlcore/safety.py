@@ -17,6 +17,9 @@ blocking read). Two watchdogs on the torque itself:
   reversing sign at tens of Hz) or chatter (torque above ``chatter_band_hz`` with more than
   ``chatter_rms_nm`` rms while the reference is still) → FAULT naming the rms and the
   dominant frequency, within one window (0.2 s by default) of it being established.
+- ``DivergenceDetector`` (``controlcore.divergence``): slow growth at any frequency from
+  0.1 Hz up, the tracking error against what the reference explains and the torque above
+  30 Hz growing exponentially → FAULT "slow divergence".
 - ``ThermalModel``: the motor's I²t winding heating, a first-order model driven by
   (τ/τ_continuous)²; its load reaching 1 → FAULT.
 
@@ -27,10 +30,12 @@ from __future__ import annotations
 
 import collections
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from .divergence import DivergenceDetector
 from .signals import Measurement, Mode, RefSample
 
 __all__ = [
@@ -52,7 +57,11 @@ class SafetyLimits:
     tip_deflection_limit_m: float = 0.3  # [m] |ŵ(L)| beyond this → FAULT
     max_consecutive_overruns: int = 20  # overrun cycles in a row → FAULT
     max_overruns_per_second: int = 100  # overruns within 1 s → FAULT
-    stale_periods: float = 2.0  # a reading older than this many periods → FAULT
+    # [s] no fresh reading for longer than this → FAULT "stale measurement"; shorter gaps
+    # (a late or lost frame) are ridden through on each reading's own timestamp. 20 ms: above
+    # the gaps measured on the emulator link (8.8 ms; a 16 ms late board tick once), 0.4x the
+    # board's 50 ms watchdog (hw/PROTOCOL.md section 7).
+    max_stale_s: float = 0.02
     max_stall_s: float = 5e-3  # [s] one cycle this late (real time) → FAULT; inf: off
     oscillation_window_s: float = 0.2  # [s] window of the oscillation/chatter detector
     oscillation_saturated_fraction: float = 0.3  # saturated share of the window → suspect
@@ -61,6 +70,14 @@ class SafetyLimits:
     chatter_rms_nm: float = 1.0  # [N m] band-limited rms, reference still → FAULT; inf: off
     thermal_continuous_torque_nm: float = 3.0  # [N m] torque the motor holds indefinitely
     thermal_time_constant_s: float = 20.0  # [s] winding heating time constant; inf: off
+    # Slow divergence (controlcore.divergence): tracking error beyond factor x the
+    # reference's peak-to-peak over the window + floor, or torque above 30 Hz growing faster
+    # than the rate [1/s] past its floor. inf floors switch a channel off.
+    divergence_error_floor_rad: float = 0.1  # [rad] 65 encoder counts
+    divergence_reference_factor: float = 2.0  # [-] a sensitivity peak of 2 (6 dB)
+    divergence_reference_window_s: float = 10.0  # [s] one period at 0.1 Hz
+    divergence_torque_floor_nm: float = 0.2  # [N m] rms above 30 Hz
+    divergence_rate_per_s: float = 0.5  # [1/s] e-folding in 2 s or faster
 
     def __post_init__(self) -> None:
         for name in (
@@ -75,7 +92,16 @@ class SafetyLimits:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {v}")
-        for name in ("max_stall_s", "chatter_rms_nm", "thermal_time_constant_s"):
+        for name in (
+            "max_stall_s",
+            "chatter_rms_nm",
+            "thermal_time_constant_s",
+            "divergence_error_floor_rad",
+            "divergence_reference_factor",
+            "divergence_reference_window_s",
+            "divergence_torque_floor_nm",
+            "divergence_rate_per_s",
+        ):
             v = getattr(self, name)
             if math.isnan(v) or v <= 0:
                 raise ValueError(f"{name} must be > 0 (inf switches it off), got {v}")
@@ -83,8 +109,8 @@ class SafetyLimits:
             raise ValueError("oscillation_saturated_fraction must be in (0, 1]")
         if self.max_consecutive_overruns < 1 or self.max_overruns_per_second < 1:
             raise ValueError("overrun thresholds must be >= 1")
-        if not self.stale_periods >= 1:
-            raise ValueError("stale_periods must be >= 1")
+        if not (math.isfinite(self.max_stale_s) and self.max_stale_s > 0):
+            raise ValueError(f"max_stale_s must be finite and > 0, got {self.max_stale_s}")
 
     def to_dict(self) -> dict:
         # JSON has no inf: a switched-off limit reads as null.
@@ -247,8 +273,21 @@ class Supervisor:
         self.limits = limits or SafetyLimits()
         self.oscillation = OscillationDetector(self.limits, dt)
         self.thermal = ThermalModel(self.limits, dt)
+        lim = self.limits
+        self.divergence = DivergenceDetector(
+            dt,
+            error_floor_rad=lim.divergence_error_floor_rad,
+            reference_factor=lim.divergence_reference_factor,
+            reference_window_s=lim.divergence_reference_window_s,
+            torque_floor_nm=lim.divergence_torque_floor_nm,
+            rate_per_s=lim.divergence_rate_per_s,
+        )
+        self._hub_angle = 0.0  # [rad] the last checked measurement's, for the divergence check
         self.mode = Mode.IDLE
         self.reason = "ready"
+        #: Called once at a stall or overrun FAULT for the likely cause, appended to the
+        #: reason (the real-time loop sets ``realtime.contention_note``); None: nothing.
+        self.explain_lateness: Callable[[], str] | None = None
         self.transitions: collections.deque[Transition] = collections.deque(maxlen=history)
         self.transition_count = 0  # every transition ever (the deque keeps the last ones)
         self._consecutive_overruns = 0
@@ -289,6 +328,7 @@ class Supervisor:
         self._consecutive_overruns = 0
         self._overrun_times.clear()
         self.oscillation.reset()
+        self.divergence.reset()
         self._go(t, Mode.RUNNING, reason)
 
     def stop(self, t: float, reason: str = "stop") -> None:
@@ -316,6 +356,7 @@ class Supervisor:
         if not m.valid:
             self.fault(t, f"unusable measurement (status {int(m.status)})")
             return 0.0
+        self._hub_angle = m.hub_angle
         if abs(m.hub_angle) > self.hub_angle_limit_rad:
             self.fault(t, f"hub angle {m.hub_angle:.3f} rad beyond ±{self.hub_angle_limit_rad} rad")
             return 0.0
@@ -334,14 +375,23 @@ class Supervisor:
     def check_stall(self, t: float, late_s: float) -> None:
         """A cycle ``late_s`` [s] past its deadline (wall clock) while RUNNING → FAULT."""
         if self.mode is Mode.RUNNING and late_s > self.limits.max_stall_s:
-            self.fault(t, f"loop stalled {late_s * 1e3:.0f} ms")
+            self.fault(t, f"loop stalled {late_s * 1e3:.0f} ms" + self._why_late())
 
-    def observe(self, t: float, wanted: float, applied: float, ref: RefSample) -> None:
-        """Real-time path, after ``check``: the torque watchdogs (oscillation, I²t)."""
+    def _why_late(self) -> str:
+        note = self.explain_lateness() if self.explain_lateness is not None else ""
+        return f": {note}" if note else ""
+
+    def observe(
+        self, t: float, wanted: float, applied: float, ref: RefSample, *, tracking: bool = True
+    ) -> None:
+        """Real-time path, after ``check``: the torque watchdogs (oscillation, slow divergence
+        unless the law ignores the reference: ``tracking`` False, I²t)."""
         load = self.thermal.update(applied)
         if self.mode is not Mode.RUNNING:
             return
         reason = self.oscillation.update(wanted, applied, ref)
+        if not reason and tracking:  # the divergence check needs a law that tracks ref
+            reason = self.divergence.update(ref.value - self._hub_angle, applied, ref.value)
         if reason:
             self.fault(t, reason)
         elif load >= 1.0:
@@ -368,4 +418,4 @@ class Supervisor:
             if self._consecutive_overruns >= lim.max_consecutive_overruns:
                 self.fault(t, f"{self._consecutive_overruns} consecutive loop overruns")
             elif len(times) >= lim.max_overruns_per_second:
-                self.fault(t, f"{len(times)} loop overruns within 1 s")
+                self.fault(t, f"{len(times)} loop overruns within 1 s" + self._why_late())

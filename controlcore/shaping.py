@@ -7,7 +7,17 @@ With K = exp(−ζπ/√(1−ζ²)) and the damped half period T/2 = π/(ω√(1
 
 - ZV:  A = (1, K)/(1+K),             t = (0, T/2)          — exact at the design point;
 - ZVD: A = (1, 2K, K²)/(1+K)²,       t = (0, T/2, T)       — zero slope in ω too, so it stays
-  good within about ±20 % of frequency error, at the price of one more half period of delay.
+  good within about ±20 % of frequency error, at the price of one more half period of delay;
+- ZVDD: A = (1, 3K, 3K², K³)/(1+K)³, t = (0, T/2, T, 3T/2) — zero second derivative as well:
+  within about ±30 %, one more half period;
+- EI (extra insensitive): three impulses over one period, placed so that the residual is
+  exactly 0 at two frequencies either side of ω and ``v_tol`` (5 %) at ω itself, which
+  widens the band where it stays under 5 % beyond the ZVD's, for the ZVD's delay. Solved
+  numerically from those conditions (:func:`ei_shaper`).
+
+:func:`residual_vibration` measures what a shaper is for, the way a control engineer would:
+the rms of the tip deflection band-passed to ``FLEX_BAND_HZ`` (8–40 Hz, the closed loop's
+flexible band) in a window after the move.
 
 :func:`shaper_from_model` designs, given the controller that will run the move, on the first
 flexible mode of that closed loop (``controlcore.margins.closed_loop_mode``: the sampled loop
@@ -31,9 +41,10 @@ from typing import Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
+from scipy import optimize, signal
 
 from .controllers.base import Controller
-from .margins import closed_loop_mode
+from .margins import FLEX_BAND_HZ, closed_loop_mode
 from .model import FlexLinkModel
 
 __all__ = [
@@ -42,6 +53,9 @@ __all__ = [
     "SHAPER_KINDS",
     "zv_shaper",
     "zvd_shaper",
+    "zvdd_shaper",
+    "ei_shaper",
+    "residual_vibration",
     "design_shaper",
     "first_system_mode",
     "shaper_from_model",
@@ -49,7 +63,7 @@ __all__ = [
 
 FloatArray = npt.NDArray[np.float64]
 #: Shaper kinds a reference spec may name ("none": no shaper). The one list of them.
-ShaperKind = Literal["none", "zv", "zvd"]
+ShaperKind = Literal["none", "zv", "zvd", "zvdd", "ei"]
 SHAPER_KINDS: tuple[str, ...] = get_args(ShaperKind)
 
 
@@ -114,13 +128,99 @@ def zvd_shaper(omega: float, zeta: float = 0.0) -> Shaper:
     return Shaper("zvd", (0.0, half, 2.0 * half), (1.0 / d, 2.0 * k / d, k * k / d), omega, zeta)
 
 
+def zvdd_shaper(omega: float, zeta: float = 0.0) -> Shaper:
+    """ZVDD shaper (zero vibration, first and second derivative) for ``omega`` [rad/s]."""
+    omega, zeta = _check(omega, zeta)
+    root = math.sqrt(1.0 - zeta * zeta)
+    k = math.exp(-zeta * math.pi / root)
+    half = math.pi / (omega * root)
+    d = (1.0 + k) ** 3
+    amps = (1.0 / d, 3.0 * k / d, 3.0 * k * k / d, k**3 / d)
+    return Shaper("zvdd", (0.0, half, 2.0 * half, 3.0 * half), amps, omega, zeta)
+
+
+def _three_impulses_with_zeros(omega: float, zeta: float, delta: float) -> FloatArray:
+    """(A₂, A₃, t₂, t₃) of a 3-impulse train (A₁ = 1 − A₂ − A₃, t₁ = 0) whose residual vanishes
+    at ω(1 − δ) and ω(1 + δ), damping ζ."""
+    period = 2.0 * math.pi / (omega * math.sqrt(1.0 - zeta * zeta))
+    # Start from the undamped solution with zeros at 1 ± δ: A = (a, 1 − 2a, a) at 0, T/2, T
+    # with cos(π(1 − δ)) = −(1 − 2a)/(2a).
+    a0 = 1.0 / (2.0 * (1.0 + math.cos(math.pi * delta)))
+    guess = np.array([1.0 - 2.0 * a0, a0, 0.5, 1.0])
+
+    def eqs(x: FloatArray) -> FloatArray:
+        a2, a3, t2, t3 = x
+        a = np.array([1.0 - a2 - a3, a2, a3])
+        t = np.array([0.0, t2, t3]) * period
+        out = []
+        for w in (omega * (1.0 - delta), omega * (1.0 + delta)):
+            wd = w * math.sqrt(1.0 - zeta * zeta)
+            z = np.sum(a * np.exp(zeta * w * t) * np.exp(1j * wd * t))
+            out += [z.real, z.imag]
+        return np.array(out)
+
+    sol, _, ok, msg = optimize.fsolve(eqs, guess, full_output=True, xtol=1e-13)
+    if ok != 1 or np.max(np.abs(eqs(sol))) > 1e-9:
+        raise ValueError(f"EI shaper: no solution at delta={delta:.3f} ({msg})")
+    return np.array([sol[0], sol[1], sol[2] * period, sol[3] * period])
+
+
+def ei_shaper(omega: float, zeta: float = 0.0, v_tol: float = 0.05) -> Shaper:
+    """Extra-insensitive shaper for ``omega`` [rad/s], damping ``zeta``: residual exactly 0 at
+    two frequencies ω(1 ± δ) and ``v_tol`` at ω, δ found by root search (undamped, 5 %:
+    δ = 0.140, the textbook EI)."""
+    omega, zeta = _check(omega, zeta)
+    if not 0.0 < v_tol < 0.2:
+        raise ValueError(f"v_tol must be in (0, 0.2), got {v_tol}")
+
+    def make(delta: float) -> Shaper:
+        a2, a3, t2, t3 = _three_impulses_with_zeros(omega, zeta, delta)
+        amps = (float(1.0 - a2 - a3), float(a2), float(a3))
+        return Shaper("ei", (0.0, float(t2), float(t3)), amps, omega, zeta)
+
+    delta = optimize.brentq(
+        lambda d: make(d).residual_vibration(omega, zeta) - v_tol, 0.01, 0.3, xtol=1e-12
+    )
+    shaper = make(delta)
+    if min(shaper.amplitudes) <= 0 or not 0 < shaper.times[1] < shaper.times[2]:
+        raise ValueError(f"EI shaper: no positive solution at zeta={zeta}")
+    return shaper
+
+
 def design_shaper(kind: ShaperKind, omega: float, zeta: float = 0.0) -> Shaper:
-    """A ZV or ZVD shaper by name ("none" has no impulse train and is refused here)."""
-    if kind == "zv":
-        return zv_shaper(omega, zeta)
-    if kind == "zvd":
-        return zvd_shaper(omega, zeta)
-    raise ValueError(f"shaper kind must be 'zv' or 'zvd', got {kind!r}")
+    """A ZV, ZVD, ZVDD or EI shaper by name ("none" has no impulse train: refused here)."""
+    makers = {"zv": zv_shaper, "zvd": zvd_shaper, "zvdd": zvdd_shaper, "ei": ei_shaper}
+    if kind not in makers:
+        raise ValueError(f"shaper kind must be one of {', '.join(makers)}, got {kind!r}")
+    return makers[kind](omega, zeta)
+
+
+def residual_vibration(
+    t: npt.ArrayLike,
+    tip_deflection: npt.ArrayLike,
+    after_s: float,
+    window_s: float = 1.5,
+    band_hz: tuple[float, float] = FLEX_BAND_HZ,
+) -> float:
+    """Residual vibration [m]: rms of the tip deflection band-passed to ``band_hz`` over
+    [``after_s``, ``after_s`` + ``window_s``) [s].
+
+    The band-pass is a 4th-order Butterworth run forwards and backwards over the whole record
+    (zero phase: the ringing is not shifted in time). ``after_s`` is when the move ends;
+    comparing shapers, give every run the same instant (the end of the slowest shaped move),
+    so none is credited with the decay of a window that starts later.
+    """
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(tip_deflection, dtype=float)
+    if t.shape != y.shape or t.size < 16:
+        raise ValueError("t and tip_deflection must be equal-length records of >= 16 samples")
+    dt = float(np.median(np.diff(t)))
+    sos = signal.butter(4, band_hz, btype="bandpass", fs=1.0 / dt, output="sos")
+    band = signal.sosfiltfilt(sos, y)
+    sel = (t >= after_s - 1e-9) & (t < after_s + window_s - 1e-9)
+    if not np.any(sel):
+        raise ValueError(f"no samples in [{after_s}, {after_s + window_s}) s")
+    return float(np.sqrt(np.mean(band[sel] ** 2)))
 
 
 def first_system_mode(

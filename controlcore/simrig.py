@@ -148,6 +148,17 @@ class SimRigConfigError(ValueError):
 _ACTUATOR_FIELDS = tuple(f.name for f in dataclasses.fields(ActuatorOptions))
 _MOTOR_FIELDS = tuple(f.name for f in dataclasses.fields(MotorOptions))
 _PARAM_FIELDS = tuple(f.name for f in dataclasses.fields(FlexLinkParams))
+#: The rig's instruments: known to whoever designs on it, whatever they assume of the beam.
+INSTRUMENT_FIELDS = (
+    "gauge_positions",
+    "gauge_factor",
+    "bridge_excitation",
+    "amplifier_gain",
+    "adc_range",
+    "adc_bits",
+    "torque_limit",
+    "encoder_counts_per_rev",
+)
 
 
 class SimRigConfig(BaseModel):
@@ -178,6 +189,14 @@ class SimRigConfig(BaseModel):
         None, gt=0.0, le=1e5, description="[Hz] first-order anti-alias filter (None: none)"
     )
     seed: int | None = Field(0, description="noise seed (None: fresh entropy)")
+    design: str | dict[str, Any] = Field(
+        "truth",
+        description=(
+            "what the controllers and observers are designed on: 'truth' (these params), "
+            "'nominal' (the paper rig's beam and hub with this rig's instruments), or an "
+            "object of FlexLinkParams fields over this rig's params"
+        ),
+    )
 
     @field_validator("params", mode="before")
     @classmethod
@@ -191,6 +210,24 @@ class SimRigConfig(BaseModel):
             raise ValueError(f"unknown parameter(s) {', '.join(unknown)}")
         full = {**FlexLinkParams.paper().to_dict(), **v}
         return FlexLinkParams.from_dict(full).to_dict()  # the physics class checks the values
+
+    @field_validator("design", mode="before")
+    @classmethod
+    def _design(cls, v: Any) -> str | dict[str, Any]:
+        if v is None:
+            return "truth"
+        if isinstance(v, str):
+            if v not in ("truth", "nominal"):
+                raise ValueError("design must be 'truth', 'nominal' or an object of rig fields")
+            return v
+        if not isinstance(v, dict):
+            raise ValueError("design must be 'truth', 'nominal' or an object of rig fields")
+        unknown = sorted(set(v) - set(_PARAM_FIELDS))
+        if unknown:
+            raise ValueError(f"unknown parameter(s) {', '.join(unknown)}")
+        out = {k: tuple(x) if isinstance(x, list) else x for k, x in v.items()}
+        FlexLinkParams.from_dict({**FlexLinkParams.paper().to_dict(), **out})  # check values
+        return out
 
     @field_validator("actuator", mode="before")
     @classmethod
@@ -218,6 +255,22 @@ class SimRigConfig(BaseModel):
     @property
     def flexlink_params(self) -> FlexLinkParams:
         return FlexLinkParams.from_dict(dict(self.params))
+
+    @property
+    def design_params(self) -> FlexLinkParams:
+        """What the design model assumes (``design``): the truth, the nominal rig, or edits.
+
+        "nominal" keeps this rig's instruments (gauges, ADC, encoder, torque limit): a lab
+        knows what it bought; the beam, hub and payload are the paper's.
+        """
+        truth = self.flexlink_params
+        if self.design == "truth":
+            return truth
+        if self.design == "nominal":
+            paper = FlexLinkParams.paper()
+            return paper.replace(**{k: getattr(truth, k) for k in INSTRUMENT_FIELDS})
+        assert isinstance(self.design, dict)
+        return truth.replace(**self.design)
 
     def build(self, rate_hz: float = 1000.0, clock: Clock = "realtime", **kw: Any) -> SimRig:
         """A fresh (unconfigured) SimRig of this description at ``rate_hz`` [Hz]."""
@@ -284,6 +337,8 @@ class SimRigConfig(BaseModel):
             # Name the changed key the message is about, else the config field.
             loc = ".".join(str(p) for p in first["loc"])
             field = next((k for k in changes if k in msg), None) or loc or None
+            if field == "design" and isinstance(changes.get("design"), dict):
+                field = next((f"design.{k}" for k in changes["design"] if k in msg), field)
             raise SimRigConfigError(f"{field}: {msg}", field) from exc
 
 
@@ -331,6 +386,8 @@ class SimRig(HardwareBackend):
             )
         self.config = config
         self.params = config.flexlink_params
+        #: what the loop designs its controllers on (``SimRigConfig.design``)
+        self.design_params = config.design_params
         self.model = FlexLinkModel(self.params, config.n_modes)
         self.actuator = config.actuator
         self.motor = config.motor

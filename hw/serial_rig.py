@@ -18,10 +18,14 @@ Link supervision, counted in ``link_stats``:
 - late frames: the newest SAMPLE of a drain is more than ``late_after_periods`` older than the
   best case seen (device timestamps mapped onto the host clock by a min-filter that follows
   crystal drift); older samples of the same drain were superseded by a late reader, not late;
-- a reading is flagged ``STALE`` (an unusable reading: the supervisor faults) when no new SAMPLE
-  arrived for ``stale_after_periods`` (default 1.5: the second read after the last good sample)
-  or the newest one is late; while stale, ``write()`` sends 0 N m whatever it is asked, and the
-  first stale read already sends it;
+- a late or lost frame is ridden through: ``read()`` returns the newest SAMPLE with its own
+  device timestamp (a repeat when nothing new came; counted as ``repeated_reads``), and the
+  estimator and observer work on that timestamp. The newest sample's *age* is how long ago it
+  was due at the best-case delay (time since its arrival + its delay above the best case);
+  only when it exceeds ``stale_after_s`` (20 ms by default, the sustained-staleness bound of
+  hw/PROTOCOL.md section 7) is a reading flagged ``STALE`` (unusable: the loop faults); while
+  so stale, ``write()`` sends 0 N m whatever it is asked, and the first stale read already
+  sends it;
 - no frame at all for ``lost_after_s``, or an I/O error (cable pulled): ``DeviceLostError``.
 
 Lockstep (``lockstep=True``, emulated boards only): the driver's clock becomes a stepped one and
@@ -84,7 +88,9 @@ LINK_STAT_KEYS = (
     "bytes_skipped",  # bytes outside valid frames
     "lost",  # device frames missing by sequence gaps
     "late",  # newest SAMPLEs of a drain that were late_after_periods older than the best case
-    "stale_reads",  # readings flagged STALE
+    "repeated_reads",  # reads that found no new SAMPLE (ridden through on the old one)
+    "stale_reads",  # readings flagged STALE (no fresh sample for more than stale_after_s)
+    "age_max_s",  # [s] the oldest newest-sample a read returned (age as in stale_after_s)
     "commands_sent",  # COMMAND frames written
     "writes_suppressed",  # write() calls that sent 0 N m because the link was stale
     "device_faults",  # FAULT frames received
@@ -132,7 +138,7 @@ class SerialRig(HardwareBackend):
         gauge_offset_v: float | Sequence[float] = 0.0,
         hello_timeout_s: float = 2.5,
         ack_timeout_s: float = 0.5,
-        stale_after_periods: float = 1.5,
+        stale_after_s: float = 0.02,
         late_after_periods: float = 2.0,
         lost_after_s: float = 0.1,
         idle_poll_s: float = 0.01,
@@ -148,15 +154,17 @@ class SerialRig(HardwareBackend):
         for name, v in (
             ("hello_timeout_s", hello_timeout_s),
             ("ack_timeout_s", ack_timeout_s),
-            ("stale_after_periods", stale_after_periods),
+            ("stale_after_s", stale_after_s),
             ("late_after_periods", late_after_periods),
             ("lost_after_s", lost_after_s),
             ("idle_poll_s", idle_poll_s),
         ):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {v}")
-        if stale_after_periods < 1.0:
-            raise ValueError("stale_after_periods must be >= 1 (a fresh sample is one period)")
+        if not rate * stale_after_s >= 1.0:
+            raise ValueError("stale_after_s must be >= one period (a fresh sample is one period)")
+        if stale_after_s >= lost_after_s:
+            raise ValueError("stale_after_s must be below lost_after_s")
         self.port = port
         self.rate_hz = int(round(rate))
         self.period_s = 1.0 / self.rate_hz
@@ -166,7 +174,7 @@ class SerialRig(HardwareBackend):
         self._offset_option = gauge_offset_v
         self.hello_timeout_s = float(hello_timeout_s)
         self.ack_timeout_s = float(ack_timeout_s)
-        self.stale_after_s = stale_after_periods * self.period_s
+        self.stale_after_s = float(stale_after_s)
         self.late_after_s = late_after_periods * self.period_s
         self.lost_after_s = float(lost_after_s)
         self.idle_poll_s = float(idle_poll_s)
@@ -198,6 +206,7 @@ class SerialRig(HardwareBackend):
         self._latest_seen = 0.0  # [s] host time the newest SAMPLE was first seen
         self._latest_excess = 0.0  # [s] its one-way delay above the floor
         self._latest_t = 0.0  # [s] its device time (unwrapped)
+        self._returned: Sample | None = None  # the sample the last read() returned
         self._last_rx = 0.0  # [s] host time of the last valid frame
         self._last_drain_wall = 0.0  # [s] wall time of the last drain (idle thread)
         self._t_hi = 0  # unwrapping of the device µs clock
@@ -485,6 +494,7 @@ class SerialRig(HardwareBackend):
                 "device_id": caps.device_id,
                 "device_rates_hz": list(caps.rates_hz),
                 "watchdog_s": caps.watchdog_ms / 1000.0,
+                "stale_after_s": self.stale_after_s,
                 "gauge_volts_per_code": caps.gauge_volts_per_code,
                 "gauge_volts_per_strain": [float(v) for v in self._vps],
                 "emulated": bool(caps.flags & CapsFlag.EMULATED),
@@ -588,7 +598,14 @@ class SerialRig(HardwareBackend):
             )
         status = DeviceStatus(s.status & 0xFF) & ~_HOST_ONLY
         st = self._stats
-        if now - self._latest_seen > self.stale_after_s or self._latest_excess > self.late_after_s:
+        if s is self._returned:
+            st["repeated_reads"] += 1  # nothing new yet: ridden through on its own timestamp
+        self._returned = s
+        # Age: how long ago this sample was due at the link's best-case delay.
+        age = now - self._latest_seen + self._latest_excess
+        if age > st["age_max_s"]:
+            st["age_max_s"] = age
+        if age > self.stale_after_s + 1e-9:  # (1 ns: a stepped clock's rounding)
             status |= DeviceStatus.STALE
             st["stale_reads"] += 1
             if not self._stale:

@@ -1,11 +1,14 @@
 """``flexlab``: the command line of FlexLink Lab.
 
     flexlab serve       start the console (sim rig by default) on http://127.0.0.1:8000
+    flexlab edge        a read-only web tier for a rig's audience, fed by its NATS bus
     flexlab simulate    one experiment offline (a preset or a JSON spec) → metrics, CSV, PNG
     flexlab reproduce   rerun the paper's Figs. 7–11 on the simulated rig
+    flexlab identify    identify the simulated rig: FRF, modes ± 95 %, Bode PNG
     flexlab emulator    the serial device emulator on a pseudo-terminal
     flexlab export      a recorded run → CSV, MCAP or MAT
     flexlab plot        recorded runs → PNG
+    flexlab map         a gain map offline (stability + metrics over two gains) → PNG, CSV
 
 Exit codes: 0 success, 1 the experiment ran but failed its purpose (e.g. a FAULT), 2 bad
 usage or input, 3 a runtime failure (port busy, device missing).
@@ -193,7 +196,20 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# --- identify ----------------------------------------------------------------------------
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from server.identify_cli import run
+
+    return run(args)
+
+
 # --- emulator ----------------------------------------------------------------------------
+def _cmd_map(args: argparse.Namespace) -> int:
+    from server.maps_cli import run
+
+    return run(args)
+
+
 def _cmd_emulator(args: argparse.Namespace, rest: list[str]) -> int:
     from hw.emulator import main as emulator_main
 
@@ -257,6 +273,22 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_edge(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from server.edge import create_edge_app
+
+    app = create_edge_app(args.rig, scene=not args.no_viser, viser_port=args.viser_port)
+    try:
+        uvicorn.run(app, host=args.host, port=args.port, log_level="warning",
+                    ws_per_message_deflate=False)  # fmt: skip
+    except KeyboardInterrupt:
+        pass
+    except OSError as exc:
+        return _die(f"the edge did not start: {exc}", EXIT_RUNTIME)
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="flexlab", description="FlexLink Lab: a web lab console for a flexible robot arm."
@@ -275,6 +307,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lecturer-token", help="token that can revoke leases (needed off loopback)")
     p.add_argument("--no-viser", action="store_true", help="do not start the 3D view")
 
+    p = sub.add_parser("edge", help="a read-only web tier fed by a rig's NATS bus")
+    p.add_argument("--rig", required=True, help="the rig server's URL, e.g. http://rig:8000")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8100, help="HTTP port (default 8100)")
+    p.add_argument("--viser-port", type=int, default=0, help="its 3D scene's port (0: any)")
+    p.add_argument("--no-viser", action="store_true", help="no 3D scene at this edge")
+
     p = sub.add_parser("simulate", help="run one experiment offline → metrics, CSV, PNG")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--preset", choices=sorted(SIM_PRESET_NAMES), help="a built-in experiment")
@@ -287,6 +326,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/paper", help="output directory (default ./out/paper)")
     p.add_argument("--only", nargs="*", help="just these presets")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    from server.identify_cli import add_parser as add_identify_parser
+
+    add_identify_parser(sub)
+
+    from server.maps_cli import add_parser as add_map_parser
+
+    add_map_parser(sub)
 
     sub.add_parser("emulator", help="the serial device emulator (see `flexlab emulator --help`)",
                    add_help=False)  # fmt: skip
@@ -316,10 +363,13 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     handlers = {
         "serve": _cmd_serve,
+        "edge": _cmd_edge,
         "simulate": _cmd_simulate,
         "reproduce": _cmd_reproduce,
+        "identify": _cmd_identify,
         "export": _cmd_export,
         "plot": _cmd_plot,
+        "map": _cmd_map,
     }
     return handlers[args.command](args)
 

@@ -153,6 +153,7 @@ class LabClient:
         self.token = token
         self._heartbeat: threading.Thread | None = None
         self._heartbeat_stop = threading.Event()
+        self._estop_url: str | None = None  # the rig core's E-STOP listener, from health
 
     # --- plumbing ------------------------------------------------------------------------
     def _headers(self) -> dict[str, str]:
@@ -284,7 +285,34 @@ class LabClient:
         return RunOut.model_validate(self._call("POST", "/api/stop"))
 
     def estop(self) -> ModeOut:
-        return ModeOut.model_validate(self._call("POST", "/api/estop"))
+        """E-STOP by both paths: the rig core's own listener first (``health().estop.http``:
+        it never waits on this web server), then ``POST /api/estop``. Raises only if both
+        fail; when the API is slow or down the listener's answer stands."""
+        direct: dict[str, Any] | None = None
+        try:
+            direct = self.estop_direct()
+        except (LabClientError, httpx.HTTPError, ValueError):
+            direct = None
+        try:
+            return ModeOut.model_validate(self._call("POST", "/api/estop"))
+        except (LabClientError, httpx.HTTPError):
+            if direct is None:
+                raise
+            return ModeOut(mode="ESTOP", reason="emergency stop (rig core's listener)")
+
+    def estop_direct(self, timeout: float = 2.0) -> dict[str, Any]:
+        """Press the rig core's own E-STOP listener only; its answer (``applied``,
+        ``applied_at_s`` [s, monotonic] of the loop's torque-0 row, or ``killed``).
+        LabClientError 404 if the server has none (thread loop runner)."""
+        if self._estop_url is None:
+            url = (self.health().model_extra or {}).get("estop", {}).get("http")
+            if not url:
+                raise LabClientError(404, {"code": "not_found", "message": "no E-STOP listener"})
+            self._estop_url = url
+        r = httpx.post(self._estop_url, timeout=timeout)
+        if r.status_code >= 400:
+            raise LabClientError(r.status_code, r.text)
+        return r.json()
 
     def reset(self, *, rig: bool = False) -> ModeOut:
         """Leave FAULT/ESTOP; ``rig=True`` also puts the simulated rig back at rest at θ = 0
@@ -389,6 +417,50 @@ class LabClient:
         return SimulateOut.model_validate(
             self._call("POST", "/api/simulate", json_body=body, timeout=timeout)
         )
+
+    # --- gain maps -----------------------------------------------------------------------
+    def gain_map(
+        self,
+        controller: str | dict[str, Any],
+        x: tuple[str, float, float, int],
+        y: tuple[str, float, float, int],
+        *,
+        reference: dict[str, Any] | None = None,
+        duration_s: float = 3.0,
+        log: bool | tuple[bool, bool] = False,
+        delay_margin: bool = True,
+        progress: Any = None,
+        timeout: float = 600.0,
+        poll: float = 0.2,
+    ) -> dict[str, Any]:
+        """A gain map (``POST /api/maps``, polled until done): the finished job's ``result``
+        (``x``, ``y``, ``metrics`` [iy][ix], ``stable``, ``mode``, ``reason``) plus its
+        ``id`` (for ``GET /api/maps/{id}.png|.csv|.npz``). ``controller``: a name or
+        ``{"name", "gains"}``; ``x``/``y``: (gain, lo, hi, n); ``progress(fraction)``."""
+        lx, ly = (log, log) if isinstance(log, bool) else log
+        body: dict[str, Any] = {
+            "controller": {"name": controller} if isinstance(controller, str) else controller,
+            "duration_s": duration_s,
+            "x": {"gain": x[0], "lo": x[1], "hi": x[2], "n": x[3], "log": lx},
+            "y": {"gain": y[0], "lo": y[1], "hi": y[2], "n": y[3], "log": ly},
+            "delay_margin": delay_margin,
+        }
+        if reference is not None:
+            body["reference"] = reference
+        job = self._call("POST", "/api/maps", json_body=body)
+        deadline = time.monotonic() + timeout
+        while True:
+            job = self._call("GET", f"/api/maps/{job['id']}")
+            if progress is not None:
+                progress(job["progress"])
+            if job["status"] == "done":
+                return {"id": job["id"], **job["result"]}
+            if job["status"] in ("failed", "cancelled"):
+                raise LabClientError(500, job.get("error") or {"message": job["status"]})
+            if time.monotonic() > deadline:
+                self._call("DELETE", f"/api/maps/{job['id']}")
+                raise TimeoutError(f"map {job['id']} not done within {timeout} s")
+            time.sleep(poll)  # polling interval, bounded by the deadline
 
     # --- stream --------------------------------------------------------------------------
     def stream(

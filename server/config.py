@@ -105,6 +105,14 @@ class Settings(BaseSettings):
     ring_seconds: float = Field(
         120.0, gt=1.0, le=3600.0, description="[s] history kept in the loop's ring buffer."
     )
+    estop_port: int = Field(
+        0,
+        ge=0,
+        le=65535,
+        description="Port of the rig core's own E-STOP listener (POST /estop, no token), bound "
+        "on the same host as the server; 0: any free port. GET /api/health names its URL "
+        "(estop.http). Process loop runner only.",
+    )
     viser: bool = Field(True, description="Start the 3D viser scene.")
     viser_host: str = Field("127.0.0.1", description="Address the viser server binds to.")
     viser_port: int = Field(8081, ge=0, le=65535, description="Port of the viser server.")
@@ -128,6 +136,13 @@ class Settings(BaseSettings):
         "MBs: seconds of stale frames for a stalled stream client before any is dropped)",
     )
     stream_max_clients: int = Field(200, ge=1, le=10_000, description="Stream client cap.")
+    ws_idle_s: float = Field(
+        10.0,
+        ge=1.0,
+        le=3600.0,
+        description="[s] a websocket client (stream, 3D view) that takes no message or answers "
+        "no ping for this long is disconnected and its slot freed.",
+    )
     scene_hz: float = Field(30.0, gt=0.0, le=120.0, description="[Hz] 3D scene update rate.")
     scene_process: bool = Field(
         False,
@@ -159,6 +174,43 @@ class Settings(BaseSettings):
         "would let any busy thread delay a request, or a loop thread in this process, 5 ms "
         "per turn)",
     )
+    bus: bool = Field(
+        True,
+        description="Publish the live data on a NATS bus (samples, state, events, scene): an "
+        "embedded nats-server (started and stopped with this server) unless nats_url is set.",
+    )
+    rig_id: str = Field(
+        "default",
+        min_length=1,
+        max_length=64,
+        description="This rig's name (as in the class database): the bus subjects are "
+        "flexlab.<rig_id>.samples and so on, with characters other than letters, digits, '-' "
+        "and '_' replaced by '_'.",
+    )
+    nats_url: str | None = Field(
+        None,
+        description="An existing NATS server for the rig core to publish on, e.g. "
+        "nats://rig:secret@nats.lab:4222 (its user must publish on flexlab.<rig_id>.>); "
+        "None: start an embedded one on this server's host.",
+    )
+    nats_ws_url: str | None = Field(
+        None, description="With nats_url: the websocket URL browsers connect to."
+    )
+    nats_viewer_user: str | None = Field(
+        None, description="With nats_url: the subscribe-only user GET /api/bus hands out."
+    )
+    nats_viewer_password: str | None = Field(None, description="Its password (public).")
+    bus_queue_frames: int = Field(
+        64, ge=1, le=4096, description="Frames waiting for the bus before the oldest is dropped."
+    )
+    foxglove_port: int | None = Field(
+        None,
+        ge=0,
+        le=65535,
+        description="Serve the samples and events to Foxglove/Lichtblick on this websocket "
+        "port (foxglove-sdk; 0: any free port); None: off.",
+    )
+    foxglove_host: str = Field("127.0.0.1", description="Address the Foxglove server binds to.")
     web_dir: Path | None = Field(
         None, description="Static console directory served at / (default: the repo's web/)."
     )

@@ -11,6 +11,8 @@ Alembic's command API — no ``alembic.ini`` is needed: ``migrate(engine)``.
 
 from __future__ import annotations
 
+import os
+import time
 from pathlib import Path
 
 from sqlalchemy import (
@@ -23,6 +25,7 @@ from sqlalchemy import (
     create_engine,
     event,
 )
+from sqlalchemy.exc import DatabaseError
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 __all__ = [
@@ -34,6 +37,11 @@ __all__ = [
     "SessionRunRow",
     "default_url",
     "make_engine",
+    "check_integrity",
+    "is_corrupt",
+    "move_aside",
+    "sqlite_path",
+    "BUSY_TIMEOUT_S",
     "migrate",
     "MIGRATIONS_DIR",
 ]
@@ -108,23 +116,81 @@ def default_url(data_dir: Path) -> str:
     return f"sqlite:///{(Path(data_dir) / 'lab.db').resolve()}"
 
 
+#: [s] the longest any statement waits for another program's lock on the database: then it
+#: fails, and the queue's writer thread retries (no request ever waits on the database).
+BUSY_TIMEOUT_S = 0.1
+
+
+def sqlite_path(url: str) -> Path | None:
+    """The file behind a ``sqlite:///`` URL (None: another database, or in memory)."""
+    if url.startswith("sqlite:///") and url != "sqlite:///:memory:":
+        return Path(url.removeprefix("sqlite:///"))
+    return None
+
+
 def make_engine(url: str) -> Engine:
-    """An engine for ``url``; SQLite gets WAL journalling and foreign keys on."""
+    """An engine for ``url``.
+
+    SQLite waits at most ``BUSY_TIMEOUT_S`` for a lock and keeps a rollback journal
+    (``journal_mode=DELETE``) with memory mapping off: WAL's shared-memory index is a mapped
+    file, and a data directory that turns read-only or full under it kills the process with
+    SIGBUS at the next page it touches. The queue writes a few rows a minute, so WAL's
+    concurrency buys nothing here.
+    """
     if url.startswith("sqlite"):
-        if url.startswith("sqlite:///") and url != "sqlite:///:memory:":
-            Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
-        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
+        path = sqlite_path(url)
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        engine = create_engine(
+            url, connect_args={"check_same_thread": False, "timeout": BUSY_TIMEOUT_S}
+        )
 
         @event.listens_for(engine, "connect")
         def _sqlite_pragmas(dbapi_conn, _record) -> None:  # type: ignore[no-untyped-def]
             cur = dbapi_conn.cursor()
-            cur.execute("PRAGMA journal_mode=WAL")  # readers never wait for the writer
-            cur.execute("PRAGMA synchronous=NORMAL")  # durable at each checkpoint, fast commits
+            cur.execute(f"PRAGMA busy_timeout={int(BUSY_TIMEOUT_S * 1000)}")
+            cur.execute("PRAGMA mmap_size=0")
+            mode = cur.execute("PRAGMA journal_mode").fetchone()
+            if mode and str(mode[0]).lower() != "delete":
+                cur.execute("PRAGMA journal_mode=DELETE")  # an older lab.db was in WAL
             cur.execute("PRAGMA foreign_keys=ON")
             cur.close()
 
         return engine
-    return create_engine(url, pool_pre_ping=True)
+    return create_engine(url, pool_pre_ping=True, pool_timeout=BUSY_TIMEOUT_S * 10)
+
+
+def check_integrity(engine: Engine) -> None:
+    """Raise ``sqlalchemy.exc.DatabaseError`` when SQLite finds the file damaged."""
+    if engine.dialect.name != "sqlite":
+        return
+    with engine.connect() as conn:
+        rows = [str(r[0]) for r in conn.exec_driver_sql("PRAGMA quick_check").fetchall()]
+    if rows != ["ok"]:
+        raise DatabaseError("PRAGMA quick_check", None, Exception("; ".join(rows[:3])))
+
+
+def is_corrupt(exc: BaseException) -> bool:
+    """A database file that is damaged or not a database at all (never a lock or a full disk)."""
+    text = str(getattr(exc, "orig", None) or exc).lower()
+    return any(m in text for m in ("malformed", "not a database", "quick_check"))
+
+
+def move_aside(path: Path, now: float) -> Path:
+    """Rename a damaged database file (and its journal) out of the way; returns the new name.
+    Kept, never deleted: someone may want to recover rows from it."""
+    stamp = time.strftime("%Y%m%dT%H%M%S", time.localtime(now))
+    target = path.with_name(f"{path.name}.corrupt-{stamp}")
+    n = 1
+    while target.exists():
+        n += 1
+        target = path.with_name(f"{path.name}.corrupt-{stamp}-{n}")
+    os.replace(path, target)
+    for suffix in ("-journal", "-wal", "-shm"):
+        side = path.with_name(path.name + suffix)
+        if side.exists():
+            os.replace(side, target.with_name(target.name + suffix))
+    return target
 
 
 def migrate(engine: Engine, revision: str = "head") -> None:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from collections.abc import Iterable
 from typing import Any
 
@@ -179,6 +180,9 @@ def install_error_handlers(app: FastAPI, *, union_tags: Iterable[str] = ()) -> N
     @app.exception_handler(LabError)
     async def _lab_error(request: Request, exc: LabError) -> JSONResponse:
         headers = {"Retry-After": "1"} if exc.status == 503 else None
+        wait = exc.extra.get("retry_after_s")
+        if isinstance(wait, int | float) and wait >= 0:  # 429 and blocks: when to try again
+            headers = {"Retry-After": str(max(1, math.ceil(wait)))}
         return JSONResponse(
             error_body(exc.code, exc.message, exc.field, **exc.extra),
             status_code=exc.status,

@@ -33,6 +33,7 @@ from controlcore.controllers.choice import ControllerChoice
 from controlcore.loop import ControlLoop, LoopCommandError
 from controlcore.loop_process import LoopProcess
 from controlcore.margins import margins
+from controlcore.model import FlexLinkModel
 from controlcore.safety import SafetyLimits
 from controlcore.simrig import SimRigConfig
 
@@ -95,6 +96,7 @@ class Lab:
             self.fields,
             queue_frames=settings.stream_queue_frames,
             max_clients=settings.stream_max_clients,
+            idle_s=settings.ws_idle_s,
         )
         token = settings.lecturer_token.get_secret_value() if settings.lecturer_token else None
         self.lease = LeaseManager(settings.lease_ttl_s, lecturer_token=token)
@@ -148,6 +150,7 @@ class Lab:
                 spin_s=spin,
                 isolate_cpu=s.loop_isolate_cpu,
                 limits=self._limits(),
+                estop_listen=(s.host, s.estop_port),
             )
         return ControlLoop(
             factory(),
@@ -284,18 +287,27 @@ class Lab:
             return None, None
         return nxt - 1, json_safe(self.schema.row_to_dict(rows[0]))
 
-    def health(self) -> dict[str, Any]:
-        status = self.status.get()
+    def health(self, host: str | None = None) -> dict[str, Any]:
+        """Never waits on the loop, a lock or the database (``Status.quick``): shared memory
+        only. ``host``: the name the caller reached us by, for the E-STOP URL."""
+        status = self.status.quick()
+        word = "ok" if status["alive"] else "loop_down"
+        if status["alive"] and status.get("stalled"):
+            word = "stalled"
+        estop_url = getattr(self.loop, "estop_url", lambda _h: None)(host)
         return {
-            "status": "ok" if status["alive"] else "loop_down",
+            "status": word,
             "version": SOFTWARE_VERSION,
             "backend": self.settings.backend,
             "mode": status["mode"],
             "reason": status["reason"],
             "loop_alive": status["alive"],
+            "loop_cycle_age_s": status.get("cycle_age_s", 0.0),
             "uptime_s": time.monotonic() - self.started_at,
             "loop_cpu": status.get("realtime", {}).get("cpu"),
             "loop_cpu_note": status.get("realtime", {}).get("note", ""),
+            "loop_isolation": status.get("realtime", {}).get("isolation"),
+            "estop": {"http": estop_url, "api": "/api/estop"},
         }
 
     def state(self) -> dict[str, Any]:
@@ -351,14 +363,27 @@ class Lab:
         ctrl = status["controller"]
         delay = float(status["backend"].get("transport_delay_s", 0.0) or 0.0)
         plant = self.rig.plant_model() or self.loop.model
-        key = json.dumps([ctrl, delay, plant.params.to_dict(), plant.n_modes], sort_keys=True)
-        return json_safe({**ctrl, "margins": self._margins(key, ctrl, plant, delay)})
+        design = self.loop.model
+        key = json.dumps(
+            [ctrl, delay, plant.params.to_dict(), plant.n_modes, design.params.to_dict()],
+            sort_keys=True,
+        )
+        out = {**ctrl, "margins": self._margins(key, ctrl, plant, delay)}
+        if design.params != plant.params:
+            # The live pair differs from the truth: also the same law designed on the truth.
+            matched = FlexLinkModel(plant.params, design.n_modes)
+            out["margins_matched"] = self._margins(key + "|matched", ctrl, plant, delay, matched)
+        return json_safe(out)
 
-    def _margins(self, key: str, ctrl: dict[str, Any], plant: Any, delay_s: float) -> Any:
-        """``controlcore.margins`` of the controller (cached: a scan takes ~0.15 s)."""
+    def _margins(
+        self, key: str, ctrl: dict[str, Any], plant: Any, delay_s: float, design: Any = None
+    ) -> Any:
+        """``controlcore.margins`` of the controller designed on ``design`` (default: the live
+        design model) on ``plant`` (cached: a scan takes ~0.15 s)."""
         if key not in self._margins_cache:
             try:
-                controller = ControllerChoice(**ctrl).build(self.loop.model, 1.0 / self.rate_hz,
+                controller = ControllerChoice(**ctrl).build(design or self.loop.model,
+                                                           1.0 / self.rate_hz,
                                                            delay_s=delay_s)  # fmt: skip
                 found = margins(plant, controller, self.rate_hz, delay_s).to_dict()
             except Exception as exc:  # noqa: BLE001 - margins inform; they never block a read
@@ -405,6 +430,7 @@ class Lab:
         """IDLE → RUNNING, recorded: the files are opened before the loop is asked.
         ``home``: first bring the arm to rest at θ = 0 (``home()``, blocking)."""
         self.status.require_alive()
+        self.recording.preflight(duration_s)  # 422/507 before the arm is homed
         if home:
             self.home()
         with self.recording.lock:

@@ -85,14 +85,14 @@ class LeaseManager:
 
     # --- changes -------------------------------------------------------------------------
     def acquire(
-        self, name: str, token: str | None = None, code: str | None = None
+        self, name: str, token: str | None = None, code: str | None = None, tab: str | None = None
     ) -> tuple[str, Lease]:
         """Take the free lease for ``name``; the current holder (by token) just renews it.
 
         Raises ``LeaseError("conflict")`` naming the holder when someone else holds it or the
         queue is not empty.
         """
-        new_token, slot = self.queue.acquire(name, token, code)
+        new_token, slot = self.queue.acquire(name, token, code, tab)
         return new_token, self._lease(slot)
 
     def heartbeat(self, token: str | None) -> Lease:

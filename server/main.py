@@ -23,13 +23,18 @@ from fastapi.staticfiles import StaticFiles
 
 from . import viz
 from .api import routers
+from .api.bus import router as bus_router
+from .api.identify import router as identify_router
+from .api.maps import router as maps_router
 from .api.replay import router as replay_router
+from .bus import Bus, start_lab_bus
 from .classroom.classroom import Classroom
 from .config import Settings
 from .errors import BodyLimitMiddleware, install_error_handlers
 from .hosts import HostCheckMiddleware, allowed_names, public_urls
 from .lab import SOFTWARE_VERSION, Lab
 from .schemas import union_tags
+from .ws_idle import ping_settings
 
 __all__ = ["create_app", "run_server", "bind_socket"]
 
@@ -44,9 +49,12 @@ and streams the live signals.
 times [s], strains dimensionless.
 
 **Access**: anyone may read and may `POST /api/estop` — from any origin, by design: stopping
-the rig never depends on a lease, a token or the page it comes from. Every other change needs
-the operator lease: `POST /api/lease` with `{"name": ...}` returns a token; send
-`Authorization: Bearer <token>` and renew it with `POST /api/lease/heartbeat` before `ttl_s`.
+the rig never depends on a lease, a token or the page it comes from. The rig core has its own
+E-STOP door as well, which bypasses this web server entirely (its requests, locks and
+database): `GET /api/health` names it as `estop.http`; `POST` there, no token, any origin.
+Every other change needs the operator lease: `POST /api/lease` with `{"name": ...}` returns a
+token; send `Authorization: Bearer <token>` and renew it with `POST /api/lease/heartbeat`
+before `ttl_s`.
 A class shares the rig through the queue: `POST /api/queue {"name"}` returns your token; when
 your turn comes confirm with `POST /api/queue/confirm`; `POST /api/lease` on a held rig answers
 409 pointing at `/api/queue`.
@@ -75,6 +83,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # that (uvicorn's worker threads, the pump, viser, the simulation worker).
         lab = Lab(settings)
         room: Classroom | None = None
+        bus: Bus | None = None
         try:
             lab.start()
             lab.stream.bind(asyncio.get_running_loop())
@@ -82,17 +91,27 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             room = Classroom(lab)  # the class queue: its database, slot timer, run hook
             room.start()
             app.state.classroom = room
+            # The NATS bus (server.bus): the pump publishes each frame on it once.
+            bus = await asyncio.to_thread(start_lab_bus, settings, lab, room)
+            app.state.bus = bus
             # Built here, not by the first GET /openapi.json inside a request (it held the
             # event loop for seconds on a loaded machine: heartbeats missed their TTL).
             await asyncio.to_thread(app.openapi)
             if settings.viser:
-                viz.attach_scene(app, lab.scene, max_relay_clients=settings.viser_max_clients)
+                viz.attach_scene(
+                    app,
+                    lab.scene,
+                    max_relay_clients=settings.viser_max_clients,
+                    idle_s=settings.ws_idle_s,
+                )
             log.info("lab ready: backend %s at %g Hz", settings.backend, settings.rate_hz)
             yield
         finally:
             if room is not None:
                 await asyncio.to_thread(room.close)
             await lab.stream.close_all()
+            if bus is not None:  # before the lab: its state is read until the bus stops
+                await asyncio.to_thread(bus.close)
             await asyncio.to_thread(lab.close)
 
     app = FastAPI(
@@ -112,6 +131,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for router in routers:
         app.include_router(router)
     app.include_router(replay_router)  # replay of recorded runs (server/api/replay.py)
+    app.include_router(bus_router)  # where the NATS bus is (server/api/bus.py)
+    app.include_router(identify_router)  # identification jobs (server/api/identify.py)
+    app.include_router(maps_router)  # gain-map jobs (server/api/maps.py)
     if settings.viser:
         app.include_router(viz.router)
     web_dir = settings.resolved_web_dir()
@@ -187,6 +209,7 @@ def run_server(settings: Settings, *, sockets: list[socket.socket] | None = None
         log_level=settings.log_level,
         lifespan="on",
         ws_per_message_deflate=False,  # frames are compressed per client: too costly at 50 Hz
+        **ping_settings(settings.ws_idle_s),  # clients that answer no ping are closed
         timeout_graceful_shutdown=5,
     )
     if sockets is None:

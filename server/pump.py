@@ -52,6 +52,9 @@ class Pump:
         self.period_s = 1.0 / stream_hz
         self.scene_period_s = 1.0 / scene_hz
         self.show = show
+        #: More readers of each batch (rows, first sample seq): the bus. Each must return
+        #: at once (queue and wake, never wait) and never raise.
+        self.taps: list[Callable[[np.ndarray, int], None]] = []
         self.lost_rows = 0
         self._ring: Any = None
         self._seq = 0
@@ -141,6 +144,8 @@ class Pump:
                 self._seq = nxt
                 if rows.shape[0]:
                     self.stream.publish(rows, first)
+                    for tap in self.taps:
+                        tap(rows, first)
                     self._show(rows[-1])
             if not alive:  # the clients first (the FAULT row is on its way), then the run
                 reason = self.status.get()["reason"]

@@ -31,6 +31,8 @@ exactly the float the loop produced (and that the stream sent, less the run's ``
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import logging
 import os
@@ -191,13 +193,42 @@ def _write_all(f: BinaryIO, data: bytes) -> None:
         view = view[n:]
 
 
+#: [B] of trailing spaces kept in every ``meta.json`` (JSON ignores them): the run's final
+#: metadata can then be written over the file in place when the disk is full, into blocks it
+#: already has, so a run cut by a full disk still ends closed, with its counters, on disk.
+META_SLACK = 32 * 1024
+
+
+def _meta_bytes(data: dict[str, Any]) -> bytes:
+    return json.dumps(json_safe(data), indent=2, allow_nan=False).encode("utf-8")
+
+
 def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    """Write ``path`` whole through a temporary file (never a half-written file)."""
     tmp = path.with_suffix(".json.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(json_safe(data), f, indent=2, allow_nan=False)
+    try:
+        with open(tmp, "wb") as f:
+            _write_all(f, _meta_bytes(data) + b"\n" + b" " * META_SLACK)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            tmp.unlink()  # a full disk: give its blocks back
+        raise
+
+
+def _write_json_in_place(path: Path, data: dict[str, Any]) -> None:
+    """Overwrite ``path`` within its current length (padded with spaces): no new blocks.
+    Raises OSError when the file is missing or the metadata no longer fits."""
+    body = _meta_bytes(data) + b"\n"
+    with open(path, "r+b") as f:
+        size = os.fstat(f.fileno()).st_size
+        if len(body) > size:
+            raise OSError(errno.ENOSPC, f"metadata ({len(body)} B) exceeds its reserve ({size} B)")
+        f.write(body + b" " * (size - len(body)))
         f.flush()
         os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 @dataclass
@@ -266,14 +297,19 @@ class RunRecorder:
 
     def _save(self, run_id: int, meta: dict[str, Any]) -> None:
         """Write a run's metadata; if the disk refuses, keep it in memory (and say so)."""
+        path = self._dir(run_id) / META
         try:
-            _write_json_atomic(self._dir(run_id) / META, meta)
+            _write_json_atomic(path, meta)
         except OSError as exc:
-            if run_id not in self._unsaved:
-                log.error("run %s: metadata not written: %s", run_id, exc)
-            self._unsaved[run_id] = {**meta, "meta_write_error": str(exc)}
-        else:
-            self._unsaved.pop(run_id, None)
+            try:  # the disk is full: over the old file, in the blocks it already holds
+                _write_json_in_place(path, meta)
+            except OSError:
+                if run_id not in self._unsaved:
+                    log.error("run %s: metadata not written: %s", run_id, exc)
+                self._unsaved[run_id] = {**meta, "meta_write_error": str(exc)}
+                return
+            log.warning("run %s: metadata written in place (%s)", run_id, exc.strerror or exc)
+        self._unsaved.pop(run_id, None)
 
     def _recover(self) -> None:
         """Mark runs a previous process left unfinished (or unreadable) as interrupted."""
@@ -291,6 +327,13 @@ class RunRecorder:
                     "end_reason": f"metadata unreadable ({type(exc).__name__})",
                 }
             if meta.get("status") not in ("recording", "finishing"):
+                continue  # closed: its ending is never rewritten
+            if meta.get("status") == "finishing" and meta.get("final_status") in END_STATES:
+                # Closed (counters, end reason) but stopped while its metrics were computed:
+                # it keeps the ending it had; only the metrics are missing.
+                meta["status"] = meta.pop("final_status")
+                meta.setdefault("metrics", {"error": "the server stopped before they were written"})
+                self._save(run_id, meta)
                 continue
             n = 0
             try:

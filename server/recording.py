@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 from typing import Any
 
@@ -108,6 +109,20 @@ class Recording:
             )
         return duration
 
+    def preflight(self, duration_s: float | None) -> None:
+        """Refuse, before the arm moves (a homing first), a run that cannot be recorded: the
+        limits, free space, and a data directory that takes no new file (read-only)."""
+        self.check_limits(duration_s)
+        path = self.recorder.data_dir
+        if not os.access(path, os.W_OK):
+            raise LabError(
+                507,
+                "insufficient_storage",
+                f"the data directory {path} is read-only: the run cannot be recorded; "
+                "the rig stays idle",
+                None,
+            )
+
     def begin(self, meta: dict[str, Any]) -> int:
         """Open the run's files (lock held by the caller); 507 if the disk refuses."""
         self.flush_previous()
@@ -170,7 +185,11 @@ class Recording:
         ended = [tr for tr in transitions if tr["from"] == "RUNNING"]
         reason = forced_reason or (ended[0]["reason"] if ended else status["reason"])
         ended_in = ended[0]["to"] if ended else status["mode"]
-        if faulted or not status["alive"] or ended_in == "FAULT":
+        # A loop killed to enforce an E-STOP is dead in mode ESTOP: an e-stop, not a crash.
+        killed_for_estop = not status["alive"] and status["mode"] == "ESTOP"
+        if killed_for_estop:
+            end_state = "estopped"
+        elif faulted or not status["alive"] or ended_in == "FAULT":
             end_state = "faulted"
         elif ended_in == "ESTOP":
             end_state = "estopped"
@@ -180,7 +199,9 @@ class Recording:
             end_state = "stopped"
         faults = [tr for tr in transitions if tr["to"] in ("FAULT", "ESTOP")]
         if not status["alive"]:  # the loop died: no transition was ever published
-            faults.append({"t": None, "from": "RUNNING", "to": "FAULT", "reason": reason})
+            faults.append(
+                {"t": None, "from": "RUNNING", "to": status["mode"], "reason": reason}
+            )
         self.recorder.finish(
             {
                 "end_seq": end_seq,

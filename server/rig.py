@@ -105,6 +105,9 @@ class Rig:
                 motor=cfg["motor"],
                 gauge_noise_v=cfg["gauge_noise_v"],
                 gauge_filter_hz=cfg["gauge_filter_hz"],
+                design=cfg["design"],
+                # what the controllers assume (the params above unless ``design`` says else)
+                design_params=design_model.params.to_dict(),
                 plant=plant.describe(),
             )
         return out

@@ -323,10 +323,14 @@ def ensure_sidecar(run: RunData | Path) -> Path | None:
         n = _count_lines(run)
         width = len(run.fields)
         tmp = out.with_name(out.name + ".tmp")
-        k = _write_columns(run, tmp, width, n)
-        if k < n:  # malformed lines were skipped: write again with the rows there are
-            _write_columns(run, tmp, width, k)
-        os.replace(tmp, out)
+        try:
+            k = _write_columns(run, tmp, width, n)
+            if k < n:  # malformed lines were skipped: write again with the rows there are
+                _write_columns(run, tmp, width, k)
+            os.replace(tmp, out)
+        except OSError:
+            tmp.unlink(missing_ok=True)  # a full disk: give the blocks back
+            raise
         info.write_text(json.dumps(stamp), encoding="utf-8")
         return out
 
@@ -350,7 +354,10 @@ def _write_columns(run: RunData, path: Path, width: int, n: int) -> int:
 def column_store(run: RunData) -> FloatArray:
     """All columns, shape (n_columns, n_rows): a read-only memory map of the sidecar for a
     finished run, an in-memory array for one still recording."""
-    path = ensure_sidecar(run)
+    try:
+        path = ensure_sidecar(run)
+    except OSError:  # a full or read-only disk takes no sidecar: parse the CSV instead
+        path = None
     if path is None:
         return np.ascontiguousarray(run.load().T)
     return np.load(path, mmap_mode="r")

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, create_model
+from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator
 
 from controlcore.controllers import controller_classes
 from controlcore.references import REFERENCE_KINDS, ReferenceSpec
@@ -98,8 +98,11 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
 class HealthOut(_Out):
     """The server answers; ``loop_alive`` and ``mode``/``reason`` say how its loop is."""
 
-    status: Literal["ok", "loop_down"] = Field(
-        "ok", description="ok, or loop_down when the control loop process is not running"
+    status: Literal["ok", "stalled", "loop_down"] = Field(
+        "ok",
+        description="ok; stalled when the loop process lives but has run no cycle for 0.1 s "
+        "(stopped or starved: mode and reason are as last known); loop_down when it is not "
+        "running",
     )
     version: str = Field(examples=["0.1.0"])
     backend: str = Field(examples=["sim"])
@@ -114,6 +117,41 @@ class HealthOut(_Out):
         "servers on one machine never share it), or null when unpinned",
     )
     loop_cpu_note: str = Field("", description="why the loop is not pinned, when it is not")
+    loop_isolation: dict[str, Any] | None = Field(
+        None,
+        examples=[
+            {
+                "level": "server",
+                "loop_cpus": [1],
+                "scheduler": "SCHED_FIFO 10",
+                "server_kept_off": [1],
+                "machine": "",
+            }
+        ],
+        description="what keeps other work off the loop's CPU. level: machine (every other "
+        "process moved off it through a cpuset: root and FLEXLAB_ISOLATE_CPU=1), server (this "
+        "server's threads and processes off it), best_effort (every loop CPU is held by "
+        "another server's loop: this loop shares the remaining CPUs, see loop_cpu_note) or off; "
+        "loop_cpus: the loop process's affinity; scheduler: its policy; server_kept_off: the "
+        "CPUs this server's other threads keep off; machine: what the cpuset did, or why not",
+    )
+    loop_cycle_age_s: float = Field(
+        0.0, description="[s] since the loop's newest cycle started (about 0.001 when healthy)"
+    )
+    estop: dict[str, str | None] = Field(
+        default_factory=dict,
+        examples=[{"http": "http://127.0.0.1:40123/estop", "api": "/api/estop"}],
+        description="Where to press E-STOP. http: the rig core's own listener (POST, no "
+        "token, any origin), which bypasses this web server's requests, locks and database "
+        "(null with the thread loop runner); api: POST /api/estop on this server",
+    )
+    storage: dict[str, Any] | None = Field(
+        None,
+        examples=[{"ok": True, "mode": "database", "error": None, "runs_ok": True}],
+        description="The lab database and the data directory: ok; mode database, or memory "
+        "(degraded: the queue is kept in memory and saved once the database answers); error; "
+        "pending_writes; runs_ok (false: the data directory cannot take a run, runs get 507)",
+    )
 
 
 # --- controllers ------------------------------------------------------------------------
@@ -140,6 +178,17 @@ def _choice_model(name: str, cls: type) -> type[BaseModel]:
         gains=(
             gains_cls | None,
             Field(None, description="gains (omitted ones take their defaults)"),
+        ),
+        design_delay_s=(
+            float | None,
+            Field(
+                None,
+                ge=0.0,
+                le=0.1,
+                description="[s] the delay the controller's predictor assumes (None: the "
+                "rig's); POST /api/simulate honours it, so holding it while varying the "
+                "model's delay_s shows the delay margin in time",
+            ),
         ),
     )
 
@@ -363,10 +412,36 @@ class ModelUpdate(_In):
         None, ge=1e-3, le=1000.0, description="[ohm] winding resistance (switches it on)"
     )
 
+    design: Any = Field(
+        None,
+        description=(
+            "what the controllers and observers are designed on: 'truth' (the rig's own "
+            "fields, the default), 'nominal' (the paper's beam and hub whatever the truth, "
+            "with this rig's instruments), or an object of rig parameter fields "
+            "(FlexLinkParams names, SI) over the rig's own"
+        ),
+        json_schema_extra={
+            "anyOf": [
+                {"type": "string", "enum": ["truth", "nominal"]},
+                {"type": "object"},
+                {"type": "null"},
+            ]
+        },
+    )
+
+    @field_validator("design", mode="before")
+    @classmethod
+    def _design(cls, v: Any) -> Any:
+        # The shape only; SimRigConfig checks the fields and names the bad one (design.x).
+        if v is None or v in ("truth", "nominal") or isinstance(v, dict):
+            return v
+        raise ValueError("design must be 'truth', 'nominal' or an object of rig fields")
+
     model_config = ConfigDict(
         json_schema_extra={
             "examples": [
                 {"n_modes": 4, "payload_mass": 0.1, "backlash_rad": 0.005},
+                {"payload_mass": 0.05, "design": "nominal"},
                 {"delay_s": 0.0012, "gauge_noise_v": 0.005, "encoder_counts_per_rev": 4096},
             ]
         }

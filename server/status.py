@@ -29,7 +29,7 @@ class Status:
 
     def __init__(self, loop: LoopHandle) -> None:
         self.loop = loop
-        self._cache: tuple[float, dict[str, Any]] | None = None
+        self._cache: tuple[float, dict[str, Any], Any] | None = None
 
     @property
     def alive(self) -> bool:
@@ -40,12 +40,22 @@ class Status:
         self._cache = None
 
     def get(self, *, fresh: bool = False) -> dict[str, Any]:
+        """The status, cached for ``_CACHE_S`` unless the loop's status version moved (an
+        E-STOP through the rig core's listener changes the mode without a command here)."""
         now = time.monotonic()
         cached = self._cache
-        if fresh or cached is None or now - cached[0] >= _CACHE_S:
-            cached = (now, self.loop.status().to_dict())
+        versioned = getattr(self.loop, "status_version", None)
+        version = versioned() if versioned is not None else None
+        if fresh or cached is None or now - cached[0] >= _CACHE_S or cached[2] != version:
+            cached = (now, self.loop.status().to_dict(), version)
             self._cache = cached
         return cached[1]
+
+    def quick(self) -> dict[str, Any]:
+        """The loop's status without waiting for it (``LoopHandle.quick_status``): shared
+        memory and what was last known; ``stalled`` when no cycle ran for a while."""
+        quick = getattr(self.loop, "quick_status", None)
+        return quick().to_dict() if quick is not None else self.get()
 
     def require_alive(self) -> None:
         """Raise 503 loop_down when the loop is not running."""

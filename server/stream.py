@@ -14,7 +14,9 @@ Frame (one JSON text message)::
 
 When the control loop goes down every client is closed with code 1011 and the reason
 (``"control loop down: ..."``), and new clients are closed the same way until Reset brings
-it back; past ``stream_max_clients`` a client is closed with 1013 ``"too many clients"``.
+it back; past ``stream_max_clients`` a client is closed with 1013 ``"too many clients"``. A
+client that takes no frame for ``idle_s`` (``FLEXLAB_WS_IDLE_S``: it stopped reading) is
+disconnected and its slot freed (``server.ws_idle``).
 
 ``seq`` counts the frames made for this client (dropped ones included), so a jump in ``seq``
 is a frame lost to a slow connection; ``first_sample`` is the loop sequence number of the first
@@ -35,6 +37,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
+
+from .ws_idle import DEFAULT_IDLE_S, ClientIdle, send_within
 
 __all__ = ["StreamHub", "encode_frame_body"]
 
@@ -88,10 +92,13 @@ class StreamHub:
         *,
         queue_frames: int = 16,
         max_clients: int = 200,
+        idle_s: float = DEFAULT_IDLE_S,
     ) -> None:
         self._fields_json = json.dumps(list(fields))
         self.queue_frames = int(queue_frames)
         self.max_clients = int(max_clients)
+        self.idle_s = float(idle_s)
+        self.evicted = 0  # clients disconnected for not reading
         self._clients: set[_Client] = set()
         self._aio: asyncio.AbstractEventLoop | None = None
         self._lock = threading.Lock()
@@ -115,6 +122,7 @@ class StreamHub:
             "clients": len(self._clients),
             "frames_published": self.frames_published,
             "frames_dropped": self.frames_dropped,
+            "clients_evicted": self.evicted,
         }
 
     # --- producer side (any thread) ------------------------------------------------------
@@ -192,7 +200,7 @@ class StreamHub:
             await asyncio.gather(sender, receiver, return_exceptions=True)
             if ws.application_state is WebSocketState.CONNECTED:
                 try:
-                    await ws.close()
+                    await asyncio.wait_for(ws.close(), self.idle_s)
                 except Exception:  # noqa: BLE001 - the peer is already gone
                     pass
 
@@ -202,12 +210,16 @@ class StreamHub:
                 await client.wake.wait()
                 client.wake.clear()
                 while client.queue:
-                    await ws.send_text(client.queue.popleft())
+                    await send_within(ws, client.queue.popleft(), self.idle_s)
                     client.sent += 1
                 if client.close is not None:
-                    await ws.close(code=client.close[0], reason=client.close[1])
+                    await asyncio.wait_for(
+                        ws.close(code=client.close[0], reason=client.close[1]), self.idle_s
+                    )
                     return
-        except (WebSocketDisconnect, RuntimeError, OSError):
+        except ClientIdle:
+            self.evicted += 1
+        except (WebSocketDisconnect, RuntimeError, OSError, TimeoutError):
             return
 
     async def _receive_loop(self, ws: WebSocket) -> None:

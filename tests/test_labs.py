@@ -18,6 +18,8 @@ from types import ModuleType
 import numpy as np
 import pytest
 
+from devkit.live_server import LiveServer
+
 LABS = Path(__file__).resolve().parents[1] / "docs" / "labs"
 sys.path.insert(0, str(LABS))  # the scripts import their shared labkit as a sibling
 
@@ -53,11 +55,12 @@ def test_lab2_q1_strain_feedback_settles_first_and_bends_less(lab2: ModuleType) 
     assert not pd["margins"]["stable"] and pd["margins"]["delay_margin_s"] < 1e-3
     assert sf["margins"]["stable"]
     assert pd["tail_torque_rms_nm"] > 10 * sf["tail_torque_rms_nm"]
-    # ... until the supervisor stops it (noise-free virtual-time run: deterministic), about
-    # 2.2 s in, with mode 4 (89.7 Hz on the 5-mode plant, docs/physics.md: 89 Hz) named.
-    assert pd["mode_at_end"] == "FAULT" and "chatter" in pd["reason"]
-    assert 1.5 < pd["duration_run_s"] < 2.5
-    assert "at 90 Hz" in pd["reason"] or "at 89 Hz" in pd["reason"]
+    # ... until the supervisor stops it (noise-free virtual-time run: deterministic): its
+    # slow-divergence check sees the torque above 30 Hz (mode 4, 89.7 Hz) grow, 1.4 s in,
+    # before the chatter check's 1 N·m would (2.2 s).
+    assert pd["mode_at_end"] == "FAULT"
+    assert pd["reason"].startswith("slow divergence: torque above 30 Hz growing")
+    assert 1.0 < pd["duration_run_s"] < 2.2
 
 
 def test_lab2_q2_g_range_from_the_sampled_loop(lab2: ModuleType) -> None:
@@ -79,11 +82,16 @@ def test_lab2_q2_g_range_from_the_sampled_loop(lab2: ModuleType) -> None:
     assert d["g=1"] == pytest.approx(0.31e-3, abs=0.02e-3)
 
 
-def test_lab2_q2_the_api_refuses_g_below_the_bound(lab2: ModuleType) -> None:
-    out = lab2.main(["refused", "--g", "-1.2"])
-    assert out["status"] == 422
-    assert out["field"] == "controller.gains.g"
-    assert "-0.35" in out["message"]  # the documented lower bound of g
+def test_lab2_q2_the_api_refuses_g_below_the_bound(lab2: ModuleType, live: LiveServer) -> None:
+    """Against a real server's answer; the script's offline check must say the same."""
+    url = ["--url", live.url]
+    served = lab2.main(["refused", "--g", "-1.2", *url])
+    assert served["status"] == 422
+    assert served["field"] == "controller.gains.g"
+    assert "-0.35" in served["message"]  # the documented lower bound of g
+    assert lab2.main(["refused", "--g", "-0.3", *url])["status"] == 200
+    offline = lab2.main(["refused", "--g", "-1.2"])
+    assert (offline["status"], offline["field"]) == (served["status"], served["field"])
     assert lab2.main(["refused", "--g", "-0.3"])["status"] == 200
 
 

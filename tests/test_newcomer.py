@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]  # the install: a 900 s bound
 #: Where tests/conftest.py keeps the background install it started at collection.
 INSTALL_KEY = pytest.StashKey[tuple[Path, "subprocess.Popen[bytes]", Path]]()
 

@@ -58,6 +58,9 @@ class Controller(abc.ABC):
     Gains: ClassVar[type[Gains]]
     #: Named gain sets (changes from the defaults), e.g. "paper": the paper-faithful gains.
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
+    #: False for a law that ignores the reference (open loop): the supervisor's slow-divergence
+    #: check, which weighs the tracking error against the reference, then stands aside.
+    follows_reference: ClassVar[bool] = True
 
     def __init__(
         self,

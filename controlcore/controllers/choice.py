@@ -38,6 +38,15 @@ class ControllerChoice(BaseModel):
     gains: dict[str, Any] = Field(
         default_factory=dict, description="gains (omitted ones take their defaults)"
     )
+    design_delay_s: float | None = Field(
+        None,
+        ge=0.0,
+        le=0.1,
+        description=(
+            "[s] the command-to-torque delay the controller's predictor assumes (None: the "
+            "rig's). Hold it and vary the rig's delay to see the delay margin in time"
+        ),
+    )
 
     @model_validator(mode="wrap")
     @classmethod
@@ -87,5 +96,6 @@ class ControllerChoice(BaseModel):
 
     def build(self, model: FlexLinkModel, dt: float, delay_s: float = 0.0) -> Controller:
         """The controller, designed on ``model`` for period ``dt`` [s] and the rig's known
-        command-to-torque delay ``delay_s`` [s]."""
-        return self.controller_class(model, dt, self.resolved_gains(), delay_s=delay_s)
+        command-to-torque delay ``delay_s`` [s] (``design_delay_s`` overrides it)."""
+        assumed = delay_s if self.design_delay_s is None else self.design_delay_s
+        return self.controller_class(model, dt, self.resolved_gains(), delay_s=assumed)

@@ -112,7 +112,7 @@ class ObserverState:
     redesign (a gain change) continues from it. Arrays are views into two buffers so that each
     real-time step is one matrix product."""
 
-    __slots__ = ("xy", "xbar", "y", "xt", "shat", "line", "land", "t_prev", "primed")
+    __slots__ = ("xy", "xbar", "y", "xt", "shat", "line", "land", "t_prev", "t_seen", "primed")
 
     def __init__(self, ns: int, n_meas: int, n_line: int) -> None:
         self.xy = np.zeros(ns + n_meas)  # [x̄[k|k−1]; y[k]]
@@ -128,14 +128,22 @@ class ObserverState:
         self.xy[:] = 0.0
         self.xt[:] = 0.0
         self.land[:] = 0.0
-        self.t_prev = math.nan
+        self.t_prev = math.nan  # [s] the instant x̄ was predicted from (x̄ is for t_prev + dt)
+        self.t_seen = math.nan  # [s] timestamp of the last reading corrected with
         self.primed = False
 
     def __reduce__(self):
         # The views must survive a deep copy and a pickle (the loop copies controller
         # prototypes, LoopProcess ships them to its child): rebuild them, copy the data.
         sizes = (self.xbar.size, self.y.size, self.line.size)
-        data = (self.xy.copy(), self.xt.copy(), self.land.copy(), self.t_prev, self.primed)
+        data = (
+            self.xy.copy(),
+            self.xt.copy(),
+            self.land.copy(),
+            self.t_prev,
+            self.t_seen,
+            self.primed,
+        )
         return (_rebuilt_state, (sizes, data))
 
     def fits(self, obs: DelayObserver) -> bool:
@@ -148,7 +156,7 @@ class ObserverState:
 
 def _rebuilt_state(sizes: tuple[int, int, int], data: tuple) -> ObserverState:
     st = ObserverState(*sizes)
-    xy, xt, land, st.t_prev, st.primed = data
+    xy, xt, land, st.t_prev, st.t_seen, st.primed = data
     st.xy[:], st.xt[:], st.land[:] = xy, xt, land
     return st
 
@@ -282,9 +290,17 @@ class DelayObserver:
         st = self.state
         if not st.primed:
             self.prime(m)
+        dt = self.dt
+        if m.t == st.t_seen:
+            # The same reading again (a late or lost frame: no fresh sample this period).
+            # x̄ is already the prediction for now: use it uncorrected and date it one period
+            # on, so the next fresh reading is stepped from the right instant.
+            st.t_prev += dt
+            st.shat[:] = st.xbar
+            return st.shat
+        st.t_seen = m.t
         h = m.t - st.t_prev
         st.t_prev = m.t
-        dt = self.dt
         if abs(h - dt) > _NOMINAL * dt and h > 0.5 * dt:
             self._propagate_extra(h)
             if not st.primed:
@@ -432,6 +448,15 @@ class ObserverGains(Gains):
         description="observer only: gauge strain noise of the Kalman design [-]; it stands "
         "for the unmodelled modes: smaller trusts the gauges more (more spill-over of mode 5)",
     )
+    observer_encoder_noise_floor: float = Field(
+        0.0,
+        ge=0.0,
+        le=0.1,
+        description="observer only: least encoder noise of the Kalman design [rad]; the "
+        "design takes max(floor, one count/sqrt(12)), so a finer encoder no longer makes a "
+        "faster, less robust filter (0: one count/sqrt(12), the default; 1.5e-3 holds the "
+        "issue-24 family for strain feedback, docs/physics.md)",
+    )
 
 
 def build_observer(controller: Any, gains: ObserverGains) -> DelayObserver | None:
@@ -439,8 +464,12 @@ def build_observer(controller: Any, gains: ObserverGains) -> DelayObserver | Non
     controller's current one so that a gain change keeps the running estimate."""
     if gains.estimate != "observer":
         return None
+    floor = gains.observer_encoder_noise_floor
+    counts = controller.model.params.encoder_resolution / math.sqrt(12)
     noise = ObserverNoise(
-        torque_noise=gains.observer_torque_noise, strain_noise=gains.observer_strain_noise
+        torque_noise=gains.observer_torque_noise,
+        strain_noise=gains.observer_strain_noise,
+        encoder_noise=max(floor, counts) if floor > 0 else None,
     )
     obs = DelayObserver(controller.model, controller.dt, controller.delay_s, noise)
     obs.adopt_state(getattr(controller, "_observer", None))

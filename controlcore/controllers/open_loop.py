@@ -66,6 +66,7 @@ class OpenLoop(Controller):
     name: ClassVar[str] = "open_loop"
     description: ClassVar[str] = "torque profile (constant, pulse, chirp, multisine), no feedback"
     Gains: ClassVar[type[Gains]] = OpenLoopGains
+    follows_reference: ClassVar[bool] = False
 
     def _apply_gains(self) -> None:
         g = self.gains

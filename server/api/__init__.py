@@ -12,6 +12,7 @@ from . import (
     model,
     queue,
     reference,
+    robustness,
     run,
     runs,
     schema,
@@ -27,6 +28,7 @@ routers: tuple[APIRouter, ...] = (
     state.router,
     schema.router,
     controller.router,
+    robustness.router,  # GET /api/controller/robustness (family scan)
     reference.router,
     run.router,
     model.router,

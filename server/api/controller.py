@@ -7,6 +7,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body
 
 from ..deps import LabDep, OperatorDep
+from ..errors import LabError
 from ..schemas import (
     CONTROLLER_EXAMPLE,
     ERROR_RESPONSES,
@@ -41,6 +42,14 @@ def set_controller(
     ],
 ) -> dict[str, Any]:
     """Choose a controller and its gains (omitted gains take defaults); bumpless when running."""
+    if choice.design_delay_s is not None:  # the live predictor assumes the rig's own delay
+        raise LabError(
+            422,
+            "invalid",
+            "design_delay_s: the live loop's predictor assumes the rig's delay; "
+            "hold a design delay in POST /api/simulate",
+            "design_delay_s",
+        )
     gains = choice.gains.model_dump() if choice.gains is not None else {}
     return lab.set_controller(choice.name, gains)
 

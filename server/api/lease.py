@@ -14,6 +14,7 @@ from pydantic import Field
 
 from ..deps import LabDep, TokenDep
 from ..schemas import ERROR_RESPONSES, LeaseInfo, LeaseOut, LeaseRequest
+from .queue import TabDep
 
 router = APIRouter(prefix="/api", tags=["lease"], responses=ERROR_RESPONSES)
 
@@ -31,10 +32,12 @@ class LeaseReleased(LeaseInfo):
 
 
 @router.post("/lease", response_model=LeaseOut)
-def acquire_lease(lab: LabDep, request: LeaseAsk, token: TokenDep) -> dict[str, Any]:
+def acquire_lease(
+    lab: LabDep, request: LeaseAsk, token: TokenDep, tab: TabDep = None
+) -> dict[str, Any]:
     """Take the operator lease (409 naming the holder and the queue if someone has it); renew
     it with ``POST /api/lease/heartbeat`` within ``ttl_s`` [s] or it expires."""
-    new_token, lease = lab.lease.acquire(request.name, token, request.code)
+    new_token, lease = lab.lease.acquire(request.name, token, request.code, tab)
     return {
         "token": new_token,
         "holder": lease.holder,

@@ -11,7 +11,7 @@ import asyncio
 import datetime as dt
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Header, Query, Request
 from fastapi.responses import PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -112,6 +112,11 @@ class QueueOut(_Out):
     store_error: str | None = Field(
         None, description="Set while the lab database fails (the queue runs on in memory)."
     )
+    rig_after_slot: dict[str, Any] | None = Field(
+        None,
+        description="How the last slot's end left the rig: homed (false when it could not be "
+        "homed, e.g. in FAULT or ESTOP: the next student must reset it), mode, mode_reason.",
+    )
     now: float = Field(description="[s] the server's clock (epoch) when this was taken.")
     version: int = Field(description="Changes whenever the queue does (for ?since=).")
     you: dict[str, Any] | None
@@ -133,6 +138,14 @@ class SessionOut(_Out):
     ended: str | None
     detail: str | None
     runs: list[dict[str, Any]]
+
+
+#: The console's per-tab id (random, in the tab's sessionStorage): a revoke's rejoin block
+#: follows the tab, so typing another name in it does not get round the block.
+TabDep = Annotated[
+    str | None,
+    Header(alias="X-Flexlab-Tab", max_length=64, description="The browser tab's own id."),
+]
 
 
 def queue_of(lab: Any) -> ClassQueue:
@@ -158,10 +171,17 @@ async def read_queue(
     return await asyncio.to_thread(queue_of(lab).snapshot, token)
 
 
-@router.post("/queue", response_model=JoinOut)
-def join_queue(lab: LabDep, body: JoinRequest, token: TokenDep) -> dict[str, Any]:
-    """Join at the back (the same person, by token or name, keeps their one place)."""
-    return queue_of(lab).join(body.name, token, body.code)
+@router.post("/queue", response_model=JoinOut, responses={429: {"model": ErrorBody}})
+def join_queue(
+    request: Request, lab: LabDep, body: JoinRequest, token: TokenDep, tab: TabDep = None
+) -> dict[str, Any]:
+    """Join at the back (the same person, by token or name, keeps their one place). 429 with
+    ``Retry-After`` when the queue is full (``FLEXLAB_QUEUE_MAX``) or one address joins too
+    often (``FLEXLAB_JOIN_BURST``, then ``FLEXLAB_JOIN_RATE_PER_S``)."""
+    room = _classroom(request)
+    if room is not None and request.client is not None:
+        room.check_join_rate(request.client.host)
+    return queue_of(lab).join(body.name, token, body.code, tab)
 
 
 @router.delete("/queue", response_model=DoneOut)

@@ -31,6 +31,8 @@ def simulate_experiment(lab: LabDep, request: SimulateRequest) -> dict[str, Any]
             "name": request.controller.name,
             "gains": gains.model_dump() if gains is not None else {},
         }
+        if request.controller.design_delay_s is not None:  # the predictor's delay, held
+            body["controller"]["design_delay_s"] = request.controller.design_delay_s
     if request.reference is not None:
         body["reference"] = request.reference.model_dump()
     if request.model is not None:

@@ -9,15 +9,18 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
+from pathlib import Path
 from typing import Any
 
 from controlcore.loop_commands import LoopCommandError
 
-from ..db import default_url, make_engine, migrate
+from ..db import default_url
 from ..errors import LabError
-from .queue import Action, ClassQueue
+from .persist import BackgroundStore
+from .queue import Action, ClassQueue, QueueError
+from .ratelimit import RateLimit
 from .settings import ClassSettings
-from .sql_store import GuardedStore, SqlStore
 from .timer import SlotTimer
 
 __all__ = ["Classroom"]
@@ -34,11 +37,15 @@ class Classroom:
         self.queue: ClassQueue = lab.lease.queue
         self.queue.config = self.settings.queue_config(lab.lease.ttl_s)
         data_dir = getattr(getattr(lab, "settings", None), "data_dir", self.settings.data_dir)
+        self.data_dir = Path(data_dir)
         self.url = self.settings.database_url or default_url(data_dir)
-        self.engine = make_engine(self.url)
-        migrate(self.engine)
-        self.store = GuardedStore(SqlStore(self.engine, self.settings.rig_id))
+        # Never fails and never waits: a database that refuses leaves the queue in memory
+        # (degraded, said in health and the queue) until it answers again.
+        self.store = BackgroundStore(self.url, self.settings.rig_id, start=False)
         self.queue.attach_store(self.store)
+        self.store.on_restored = self.queue.restore
+        self.store.start()
+        self.joins = RateLimit(self.settings.join_rate_per_s, self.settings.join_burst)
         self.timer = SlotTimer(self.queue, self.act)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._event: asyncio.Event | None = None
@@ -58,7 +65,27 @@ class Classroom:
             self.queue.listeners.remove(self._on_change)
         except ValueError:
             pass
-        self.engine.dispose()
+        self.store.close()
+
+    def check_join_rate(self, address: str) -> None:
+        """429 with the wait when ``address`` joins faster than the settings allow."""
+        wait = self.joins.take(address)
+        if wait > 0:
+            raise QueueError(
+                429,
+                "too_many_requests",
+                f"too many joins from {address}: try again in {wait:.1f} s",
+                None,
+                retry_after_s=wait,
+            )
+
+    def storage(self) -> dict[str, Any]:
+        """The lab database's and the data directory's state for ``GET /api/health`` (never
+        waits on the database; two system calls on the directory)."""
+        out = self.store.status()
+        out["runs_ok"], out["runs_error"] = data_dir_state(self.data_dir)
+        out["ok"] = out["ok"] and out["runs_ok"]
+        return out
 
     # --- the rig -------------------------------------------------------------------------
     def act(self, action: Action) -> None:
@@ -84,6 +111,18 @@ class Classroom:
             except Exception:  # noqa: BLE001 - a rig that cannot home stays stopped
                 log.exception("homing the rig at the end of a slot failed")
         log.info("slot ended (%s): rig stopped%s", action.reason, " and homed" if homed else "")
+        try:
+            state = lab.status.get(fresh=True)
+            mode, reason = state["mode"], state["reason"]
+        except Exception:  # noqa: BLE001 - a lab without a status (tests): say nothing more
+            mode, reason = None, None
+        # What the next student (and the console) is told: never "homed" for a rig in FAULT.
+        self.queue.rig_after_slot = {
+            "reason": action.reason,
+            "homed": homed and mode not in ("FAULT", "ESTOP"),
+            "mode": mode,
+            "mode_reason": reason,
+        }
 
     def on_run_started(self, run_id: int, operator: str | None) -> None:
         """File a run under the slot in progress (the lab calls this as a run starts)."""
@@ -125,3 +164,21 @@ class Classroom:
             await asyncio.wait_for(event.wait(), timeout_s)
         except TimeoutError:
             pass
+
+
+#: [B] a data directory with less free space than this takes no run (it would be cut at once).
+MIN_FREE_BYTES = 1 << 20
+
+
+def data_dir_state(path: Path) -> tuple[bool, str | None]:
+    """(may a run be recorded in ``path``, why not)."""
+    try:
+        if not os.access(path, os.W_OK):
+            return False, f"the data directory {path} is read-only"
+        st = os.statvfs(path)
+    except OSError as exc:
+        return False, f"the data directory {path}: {exc.strerror or exc}"
+    free = st.f_bavail * st.f_frsize
+    if free < MIN_FREE_BYTES:
+        return False, f"the data directory {path} is full ({free} B free)"
+    return True, None

@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from ..errors import LabError, LeaseError
+from .names import NameError_, clean_name, is_reserved, name_key
 from .store import (
     BlockRecord,
     MemoryStore,
@@ -79,13 +80,12 @@ def same_digest(a: str | None, b: str | None) -> bool:
 
 
 def normal_name(name: str) -> str:
-    """A display name with its whitespace collapsed."""
-    return " ".join(name.split())
-
-
-def name_key(name: str) -> str:
-    """What makes two names the same person: case and spacing ignored."""
-    return normal_name(name).casefold()
+    """A display name: NFKC, whitespace collapsed; 422 naming ``name`` when it may not be one
+    (controls, bidi overrides, invisible characters, blank: ``server.classroom.names``)."""
+    try:
+        return clean_name(name)
+    except NameError_ as exc:
+        raise QueueError(422, "invalid", str(exc), "name") from None
 
 
 @dataclass(frozen=True)
@@ -98,6 +98,7 @@ class QueueConfig:
     lease_ttl_s: float = 10.0
     rejoin_block_s: float = 120.0
     class_code: str | None = None
+    queue_max: int = 200  # people waiting at most (FLEXLAB_QUEUE_MAX); beyond: 429
 
     def __post_init__(self) -> None:
         for name in ("slot_s", "confirm_s", "lease_ttl_s"):
@@ -106,6 +107,8 @@ class QueueConfig:
         for name in ("handover_s", "rejoin_block_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.queue_max < 1:
+            raise ValueError(f"queue_max must be >= 1, got {self.queue_max}")
 
 
 @dataclass
@@ -115,6 +118,7 @@ class Waiting:
     name: str
     digest: str
     joined_at: float  # [s] wall clock
+    tab: str | None = None  # digest of the browser tab that joined (X-Flexlab-Tab), if sent
 
 
 @dataclass
@@ -131,6 +135,7 @@ class Slot:
     last_seen: float = 0.0  # [s] last heartbeat
     frozen_left_s: float | None = None  # [s] deadline - now while paused
     joined_at: float = 0.0  # kept so a preempted student goes back with their place
+    tab: str | None = None  # the tab's digest (a revoke's block follows it)
 
     @property
     def lecturer(self) -> bool:
@@ -157,6 +162,7 @@ class _State:
     maintenance: bool = False
     message: str = ""
     blocks: dict[str, float] = field(default_factory=dict)  # "name:<key>"/"token:<dg>" -> until
+    blocks_expire_at: float = math.inf  # [s] the earliest ``until`` in ``blocks``
 
 
 class ClassQueue:
@@ -183,7 +189,10 @@ class ClassQueue:
         # True once a slot timer executes the actions and reports ``rig_safe()``: then the
         # handover gap starts when the rig is safe, not when the slot ends.
         self.wait_for_safe = False
+        #: How the last slot's end left the rig (``Classroom.act``): homed, or why not.
+        self.rig_after_slot: dict[str, Any] | None = None
         self.store: QueueStore = MemoryStore()
+        self._blocks_cache: list[BlockRecord] | None = None
         self.attach_store(store or self.store)
 
     # --- persistence ---------------------------------------------------------------------
@@ -201,6 +210,7 @@ class ClassQueue:
                 blocks={b.key: b.until for b in snap.blocks if b.until > now},
             )
             self._s = s
+            self._blocks_changed()
             self._actions.clear()
             self._advance(now)
             self._changed()
@@ -214,9 +224,21 @@ class ClassQueue:
                 paused=s.paused,
                 maintenance=s.maintenance,
                 message=s.message,
-                blocks=[BlockRecord(k, u) for k, u in s.blocks.items()],
+                blocks=self._block_records(),
             )
         )
+
+    def _block_records(self) -> list[BlockRecord]:
+        """The blocks as records, rebuilt only after they changed (``_blocks_changed``): a
+        queue change costs nothing per block, whatever their number."""
+        if self._blocks_cache is None:
+            self._blocks_cache = [BlockRecord(k, u) for k, u in self._s.blocks.items()]
+        return self._blocks_cache
+
+    def _blocks_changed(self) -> None:
+        s = self._s
+        s.blocks_expire_at = min(s.blocks.values(), default=math.inf)
+        self._blocks_cache = None
 
     # --- identity ------------------------------------------------------------------------
     def is_lecturer(self, token: str | None) -> bool:
@@ -297,6 +319,7 @@ class ClassQueue:
                 "rejoin_block_s": c.rejoin_block_s,
                 "class_code_required": bool(c.class_code),
                 "store_error": getattr(self.store, "error", None),
+                "rig_after_slot": self.rig_after_slot,
                 "now": now,
                 "version": self.version,
                 "you": self._you(token, now, etas),
@@ -428,7 +451,7 @@ class ClassQueue:
             raise LeaseError("forbidden", f"the lease is held by {who!r}", holder=who)
 
     def acquire(
-        self, name: str, token: str | None = None, code: str | None = None
+        self, name: str, token: str | None = None, code: str | None = None, tab: str | None = None
     ) -> tuple[str, Slot]:
         """``POST /api/lease``: take the free rig at once (no queue, no confirm), renew your
         own slot, or confirm an offer. Refused with 409 naming the holder (and the queue)
@@ -455,13 +478,14 @@ class ClassQueue:
                     "GET /api/queue shows your place)",
                     holder=who,
                 )
-            name = self._check_name(name, None, now)
+            tab_dg = token_digest(tab) if tab else None
+            name = self._check_name(name, None, now, tab_dg)
             # Nobody waits: a handover gap in progress (its stop and home are already under
             # way) does not hold up a direct taker, as before the queue existed.
             s.handover_until = s.handover_frozen_s = None
             s.handover_pending = False
             new_token = secrets.token_urlsafe(24)
-            slot = self._offer(Waiting(name, token_digest(new_token), now), now)
+            slot = self._offer(Waiting(name, token_digest(new_token), now, tab_dg), now)
             self._confirm(slot, now)
             self._changed()
         self._notify()
@@ -499,7 +523,7 @@ class ClassQueue:
                 if slot.lecturer:
                     self._end(slot, now, "released", "the lecturer released the rig")
                 else:
-                    self._block(slot.name, slot.digest, now)
+                    self._block(slot.name, slot.digest, now, slot.tab)
                     self._end(slot, now, "revoked", "revoked by the lecturer")
                 name = slot.name
             else:
@@ -515,7 +539,9 @@ class ClassQueue:
         return name
 
     # --- students ------------------------------------------------------------------------
-    def join(self, name: str, token: str | None = None, code: str | None = None) -> dict[str, Any]:
+    def join(
+        self, name: str, token: str | None = None, code: str | None = None, tab: str | None = None
+    ) -> dict[str, Any]:
         """``POST /api/queue``: join at the back. The same person (by token, by name) gets
         their existing place back, never a second one."""
         with self._lock:
@@ -529,9 +555,21 @@ class ClassQueue:
                     )
                 return self._join_answer(token or "", now)
             self._check_open(code)
-            name = self._check_name(name, token_digest(token) if token else None, now)
+            tab_dg = token_digest(tab) if tab else None
+            name = self._check_name(name, token_digest(token) if token else None, now, tab_dg)
+            c = self.config
+            if len(self._s.waiting) >= c.queue_max:
+                wait = min(c.slot_s + c.handover_s, 60.0)
+                raise QueueError(
+                    429,
+                    "queue_full",
+                    f"the queue is full ({c.queue_max} waiting, FLEXLAB_QUEUE_MAX): "
+                    f"try again in {math.ceil(wait)} s",
+                    None,
+                    retry_after_s=wait,
+                )
             new_token = secrets.token_urlsafe(24)
-            self._s.waiting.append(Waiting(name, token_digest(new_token), now))
+            self._s.waiting.append(Waiting(name, token_digest(new_token), now, tab_dg))
             self._save_queue()
             self._advance(now)
             self._changed()
@@ -633,7 +671,7 @@ class ClassQueue:
             key = name_key(name)
             slot = self._s.slot
             if slot is not None and not slot.lecturer and name_key(slot.name) == key:
-                self._block(slot.name, slot.digest, now)
+                self._block(slot.name, slot.digest, now, slot.tab)
                 self._end(slot, now, "revoked", "removed by the lecturer")
                 self._advance(now)
                 self._changed()
@@ -641,7 +679,7 @@ class ClassQueue:
             else:
                 idx = self._index_of(key)
                 w = self._s.waiting[idx]
-                self._block(w.name, w.digest, now)
+                self._block(w.name, w.digest, now, w.tab)
                 self._s.waiting.pop(idx)
                 self._save_queue()
                 self._advance(now)
@@ -727,10 +765,24 @@ class ClassQueue:
             s.handover_frozen_s = None
 
     def set_maintenance(self, token: str | None, on: bool, message: str = "") -> None:
-        """Close (``on``) or reopen the queue to students; the message is shown to all."""
+        """Close (``on``) or reopen the queue to students; the message is shown to all.
+
+        A student holding (or offered) the rig loses it at once, as in a preempt: their run
+        is stopped and they go back to the head of the queue, first offered when maintenance
+        ends. The lecturer's own hold is left alone (they may be the one fixing the rig)."""
         with self._lock:
             self.require_lecturer(token)
             now = self._tick()
+            s = self._s
+            slot = s.slot
+            if on and slot is not None and not slot.lecturer:
+                detail = f"maintenance: {message}" if message else "the rig went into maintenance"
+                self._end(slot, now, "preempted", detail[:200], handover=False)
+                if slot.phase == "active":
+                    self._actions.append(Action("stop", home=False, reason="maintenance"))
+                s.waiting.insert(
+                    0, Waiting(slot.name, slot.digest or "", slot.joined_at, slot.tab)
+                )
             self._s.maintenance = bool(on)
             self._s.message = message if on else ""
             self._save_queue()
@@ -752,7 +804,9 @@ class ClassQueue:
             if slot is not None:
                 self._end(slot, now, "preempted", "the lecturer took the rig", handover=False)
                 self._actions.append(Action("stop", home=False, reason="preempted"))
-                s.waiting.insert(0, Waiting(slot.name, slot.digest or "", slot.joined_at))
+                s.waiting.insert(
+                    0, Waiting(slot.name, slot.digest or "", slot.joined_at, slot.tab)
+                )
                 self._save_queue()
                 student = slot.name
             s.handover_until = s.handover_frozen_s = None
@@ -783,8 +837,40 @@ class ClassQueue:
     ) -> list[SessionRecord]:
         """The lecturer's sessions log: slots offered in [since, until), oldest first."""
         self.require_lecturer(token)
-        with self._lock:  # a consistent read while slots open and close
-            return self.store.sessions(since, until)
+        # Not under the queue's lock: the store reads its database (bounded) on this thread.
+        return self.store.sessions(since, until)
+
+    def restore(self, snap: QueueSnapshot) -> None:
+        """The database answers again after a start without it: merge in the queue it had
+        saved. Those who waited before the restart go first, in their order; nobody twice
+        (by token or name); blocks keep the later end; pause and maintenance stay on if
+        either side had them on."""
+        with self._lock:
+            now = self.clock()
+            s = self._s
+            seen = {w.digest for w in s.waiting} | {name_key(w.name) for w in s.waiting}
+            if s.slot is not None:
+                seen |= {s.slot.digest or "", name_key(s.slot.name)}
+            earlier = [
+                Waiting(w.name, w.digest, w.joined_at)
+                for w in snap.waiting
+                if w.digest not in seen and name_key(w.name) not in seen
+            ]
+            s.waiting[:0] = earlier
+            for b in snap.blocks:
+                if b.until > now:
+                    s.blocks[b.key] = max(b.until, s.blocks.get(b.key, 0.0))
+            self._blocks_changed()
+            if snap.maintenance and not s.maintenance:
+                s.maintenance, s.message = True, snap.message
+            if snap.paused and not s.paused:
+                s.paused = True
+                if s.slot is not None and not s.slot.lecturer:
+                    s.slot.frozen_left_s = self._left(s.slot, now)
+            self._save_queue()
+            self._advance(now)
+            self._changed()
+        self._notify()
 
     # --- runs ----------------------------------------------------------------------------
     def note_run(self, run_id: int, operator: str | None) -> None:
@@ -856,13 +942,13 @@ class ClassQueue:
         ):
             raise QueueError(403, "forbidden", "a valid class code is needed to join", "code")
 
-    def _check_name(self, name: str, digest: str | None, now: float) -> str:
+    def _check_name(
+        self, name: str, digest: str | None, now: float, tab: str | None = None
+    ) -> str:
         name = normal_name(name)
-        if not name:
-            raise QueueError(422, "invalid", "name must not be blank", "name")
         key = name_key(name)
-        if key == LECTURER:
-            raise QueueError(422, "invalid", "'lecturer' is reserved", "name")
+        if is_reserved(name):
+            raise QueueError(422, "invalid", f"{name!r} reads as 'lecturer': reserved", "name")
         s = self._s
         taken = [w.name for w in s.waiting]
         if s.slot is not None and not s.slot.lecturer:
@@ -872,6 +958,7 @@ class ClassQueue:
         until = max(
             s.blocks.get(f"name:{key}", 0.0),
             s.blocks.get(f"token:{digest}", 0.0) if digest else 0.0,
+            s.blocks.get(f"tab:{tab}", 0.0) if tab else 0.0,  # another name, the same tab
         )
         if until > now:
             wait = until - now
@@ -884,13 +971,19 @@ class ClassQueue:
             )
         return name
 
-    def _block(self, name: str, digest: str | None, now: float) -> None:
+    def _block(self, name: str, digest: str | None, now: float, tab: str | None = None) -> None:
+        """Block the person from rejoining: by name (every look-alike), by their token, and
+        by their browser tab (so another name typed in the same tab is refused too)."""
         until = now + self.config.rejoin_block_s
         if until <= now:
             return
         self._s.blocks[f"name:{name_key(name)}"] = until
         if digest:
             self._s.blocks[f"token:{digest}"] = until
+        if tab:
+            self._s.blocks[f"tab:{tab}"] = until
+        self._blocks_cache = None
+        self._s.blocks_expire_at = min(self._s.blocks_expire_at, until)
         self._save_queue()
 
     def _offer(self, w: Waiting, now: float) -> Slot:
@@ -904,6 +997,7 @@ class ClassQueue:
             deadline=now + self.config.confirm_s,
             last_seen=now,
             joined_at=w.joined_at,
+            tab=w.tab,
         )
         self._s.slot = slot
         self._changed()
@@ -935,12 +1029,12 @@ class ClassQueue:
 
     def _advance(self, now: float) -> None:
         s, c = self._s, self.config
+        if now >= s.blocks_expire_at:  # one scan when a block is due, not one per call
+            for k in [k for k, u in s.blocks.items() if u <= now]:
+                del s.blocks[k]
+            self._blocks_changed()
+            self._save_queue()
         for _ in range(len(s.waiting) + 8):  # each pass makes one transition at most
-            expired = [k for k, u in s.blocks.items() if u <= now]
-            if expired:
-                for k in expired:
-                    del s.blocks[k]
-                self._save_queue()
             slot = s.slot
             if slot is not None and not slot.lecturer:
                 if slot.phase == "active" and now >= slot.last_seen + c.lease_ttl_s:

@@ -9,7 +9,10 @@ from collections.abc import Iterable
 
 from .store import SessionRecord
 
-__all__ = ["day_bounds", "sessions_csv", "CSV_COLUMNS"]
+__all__ = ["day_bounds", "sessions_csv", "spreadsheet_safe", "CSV_COLUMNS"]
+
+#: A cell starting with one of these is a formula (or becomes one) in a spreadsheet (OWASP).
+_FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
 
 CSV_COLUMNS = (
     "id",
@@ -39,26 +42,36 @@ def _iso(t: float | None) -> str:
     return dt.datetime.fromtimestamp(t).astimezone().isoformat(timespec="seconds")
 
 
+def spreadsheet_safe(text: str) -> str:
+    """A user's text as a CSV cell a spreadsheet shows and never runs: a leading ``=``, ``+``,
+    ``-``, ``@``, tab or carriage return is prefixed with ``'`` (OWASP CSV injection)."""
+    return "'" + text if text.startswith(_FORMULA_START) else text
+
+
 def sessions_csv(records: Iterable[SessionRecord]) -> str:
-    """One line per slot; times in the server's local time with their UTC offset."""
+    """One line per slot; times in the server's local time with their UTC offset.
+
+    ``from`` and ``duration_s`` are empty for an offer nobody confirmed (nobody operated);
+    every text cell goes through :func:`spreadsheet_safe`."""
     out = io.StringIO()
     w = csv.writer(out, lineterminator="\n")
     w.writerow(CSV_COLUMNS)
     for r in records:
         j = r.to_json()
-        duration = "" if j["to"] is None else f"{j['to'] - j['from']:.1f}"
+        start = r.started_at
+        duration = "" if j["to"] is None or start is None else f"{j['to'] - start:.1f}"
         w.writerow(
             [
                 j["id"],
-                j["name"],
+                spreadsheet_safe(j["name"]),
                 j["role"],
                 _iso(j["offered_at"]),
-                _iso(j["from"]),
+                _iso(start),
                 _iso(j["to"]),
                 duration,
                 int(j["confirmed"]),
-                j["ended"] or "in progress",
-                j["detail"] or "",
+                spreadsheet_safe(j["ended"] or "in progress"),
+                spreadsheet_safe(j["detail"] or ""),
                 " ".join(str(run["id"]) for run in j["runs"]),
             ]
         )

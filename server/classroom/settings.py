@@ -35,6 +35,15 @@ class ClassSettings(BaseSettings):
     class_code: SecretStr | None = Field(
         None, description="Code students type to join (unset: anyone may join)."
     )
+    queue_max: int = Field(
+        200, ge=1, le=100_000, description="People waiting at most; beyond: 429 queue_full."
+    )
+    join_rate_per_s: float = Field(
+        2.0, gt=0.0, le=1000.0, description="[1/s] joins per client address, after the burst."
+    )
+    join_burst: int = Field(
+        60, ge=1, le=100_000, description="Joins at once per client address (a class's NAT)."
+    )
     database_url: str | None = Field(
         None, description="SQLAlchemy URL of the lab database (default: SQLite in data_dir)."
     )
@@ -55,4 +64,5 @@ class ClassSettings(BaseSettings):
             lease_ttl_s=lease_ttl_s,
             rejoin_block_s=self.rejoin_block_s,
             class_code=code or None,
+            queue_max=self.queue_max,
         )

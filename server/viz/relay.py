@@ -41,6 +41,7 @@ from starlette.websockets import WebSocketDisconnect, WebSocketState
 from controlcore.estimation import GaugeDecoupler
 from controlcore.model import FlexLinkModel
 
+from ..ws_idle import DEFAULT_IDLE_S, ClientIdle, send_within
 from .process import SceneProcess
 from .scene import VIEW_HEADER, VIEW_TAG_RE, BeamScene
 
@@ -84,6 +85,7 @@ class RelayLimit:
     counters safe to read from any thread)."""
 
     max_clients: int = DEFAULT_MAX_RELAY_CLIENTS
+    idle_s: float = DEFAULT_IDLE_S  # [s] a browser that takes nothing this long is dropped
     active: int = 0
     refused: int = 0
     served: int = 0
@@ -127,10 +129,11 @@ def attach_scene(
     scene: SceneView | None,
     *,
     max_relay_clients: int = DEFAULT_MAX_RELAY_CLIENTS,
+    idle_s: float = DEFAULT_IDLE_S,
 ) -> None:
-    """Give ``app`` its 3D scene (``None``: the view is off, its routes answer 503) and the
-    relay's cap."""
-    app.state.viz_state = _VizState(scene, RelayLimit(max_relay_clients))
+    """Give ``app`` its 3D scene (``None``: the view is off, its routes answer 503), the
+    relay's cap and its idle limit [s] (``server.ws_idle``)."""
+    app.state.viz_state = _VizState(scene, RelayLimit(max_relay_clients, idle_s))
 
 
 def _state(app: Any) -> _VizState:
@@ -250,7 +253,11 @@ async def relay_viser_websocket(websocket: WebSocket) -> None:
     tag = websocket.query_params.get("view")
     try:
         await _relay(
-            websocket, scene.port, offered, tag if tag and VIEW_TAG_RE.match(tag) else None
+            websocket,
+            scene.port,
+            offered,
+            tag if tag and VIEW_TAG_RE.match(tag) else None,
+            idle_s=limit.idle_s,
         )
     finally:
         limit.release()
@@ -263,7 +270,12 @@ async def _refuse(websocket: WebSocket, offered: list[str], code: int, reason: s
 
 
 async def _relay(
-    websocket: WebSocket, port: int, offered: list[str], tag: str | None = None
+    websocket: WebSocket,
+    port: int,
+    offered: list[str],
+    tag: str | None = None,
+    *,
+    idle_s: float = DEFAULT_IDLE_S,
 ) -> None:
     try:
         upstream = await websockets.asyncio.client.connect(
@@ -293,11 +305,8 @@ async def _relay(
                     await upstream.send(data)
 
         async def viser_to_browser() -> None:
-            async for data in upstream:
-                if isinstance(data, bytes):
-                    await websocket.send_bytes(data)
-                else:
-                    await websocket.send_text(data)
+            async for data in upstream:  # a browser that stops reading is dropped (ClientIdle)
+                await send_within(websocket, data, idle_s)
 
         tasks = [asyncio.create_task(browser_to_viser()), asyncio.create_task(viser_to_browser())]
         try:
@@ -311,6 +320,7 @@ async def _relay(
                     WebSocketDisconnect,
                     websockets.exceptions.ConnectionClosed,
                     RuntimeError,
+                    ClientIdle,
                 ):
                     await task
     finally:

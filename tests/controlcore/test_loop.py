@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import re
 import signal
 import threading
 import time
@@ -36,6 +37,29 @@ def _handle_members() -> set[str]:
     from controlcore.loop_handle import LoopHandle
 
     return {n for n in vars(LoopHandle) if not n.startswith("_")}
+
+
+def _spin_until(predicate, timeout_s: float, what: str):
+    """Busy-wait for ``predicate()`` (truthy, returned) within a deadline: these tests time
+    the loop's reaction, so they poll without sleeping, but never forever."""
+    deadline = time.monotonic() + timeout_s
+    while not (value := predicate()):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what}: not within {timeout_s} s")
+    return value
+
+
+def _torque_seen(ring, column: int):
+    """A predicate: some row read since the last call applied torque (reads the ring on);
+    true as the ring's next sequence number then."""
+    seq = 0
+
+    def seen() -> int:
+        nonlocal seq
+        rows, seq = ring.read_since(seq)
+        return seq if len(rows) and (rows[:, column] != 0).any() else 0
+
+    return seen
 
 
 def _columns(loop: ControlLoop, since: int = 0) -> dict[str, np.ndarray]:
@@ -151,8 +175,12 @@ def test_frozen_readings_are_stale_and_fault() -> None:
     st = loop.status()
     assert st.mode == "FAULT"
     fault_t = [tr["t"] for tr in st.transitions if tr["to"] == "FAULT"][0]
-    # Stale after more than `stale_periods` (2) repeats of the same timestamp.
-    assert fault_t == pytest.approx(0.052, abs=1.5e-3)
+    # The last fresh reading is cycle 49's; repeats are ridden through until one is older than
+    # SafetyLimits.max_stale_s (20 ms): the 21st, at 0.049 + 0.021 s.
+    assert fault_t == pytest.approx(0.070, abs=0.5e-3)
+    assert st.reason == (
+        "stale measurement: no fresh reading for 21 ms (bound 20 ms, SafetyLimits.max_stale_s)"
+    )
 
 
 def test_live_gain_change_and_bumpless_controller_switch() -> None:
@@ -182,21 +210,14 @@ def test_estop_latches_in_real_time_from_another_thread() -> None:
         loop.set_controller("strain_feedback", STRAIN_FB)
         loop.set_reference({"kind": "step", "amplitude": 1.0})
         loop.run()
-        seen_running = threading.Event()
-        seq = 0
-        while not seen_running.is_set():
-            rows, seq = loop.ring.read_since(seq)
-            if rows.size and (rows[:, loop.schema.index["torque"]] != 0).any():
-                seen_running.set()
+        _spin_until(_torque_seen(loop.ring, loop.schema.index["torque"]), 10.0, "torque")
         threading.Thread(target=loop.estop).start()
-        while loop.mode is not Mode.ESTOP:
-            pass
+        _spin_until(lambda: loop.mode is Mode.ESTOP, 5.0, "ESTOP")
         mark = loop.ring.seq
         with pytest.raises(LoopCommandError, match="reset first"):
             loop.run()
         # Wait for 50 more cycles, then check that all of them applied zero torque.
-        while loop.ring.seq < mark + 50:
-            pass
+        _spin_until(lambda: loop.ring.seq >= mark + 50, 5.0, "50 cycles after the e-stop")
         c = _columns(loop, mark)
         assert np.all(c["torque"] == 0.0) and np.all(c["mode"] == Mode.ESTOP)
         timing = loop.status().timing
@@ -219,7 +240,9 @@ def test_loop_in_its_own_process_streams_through_shared_memory() -> None:
         assert e.value.code == "not_found"
         proc.run(duration_s=1.0)
         seq, angles = 0, []
+        deadline = time.monotonic() + 30.0  # a 1 s run, on a loaded machine
         while proc.status().mode == "RUNNING" or not angles:
+            assert time.monotonic() < deadline, "the 1 s run did not end"
             rows, seq = proc.ring.read_since(seq)
             if rows.size:
                 angles.extend(rows[:, proc.schema.index["hub_angle"]].tolist())
@@ -337,7 +360,9 @@ def test_every_published_row_is_final() -> None:
     loop.start()
     try:
         seq, newest = 0, []
+        deadline = time.monotonic() + 30.0
         while len(newest) < 200:
+            assert time.monotonic() < deadline, f"{len(newest)} reads with rows in 30 s"
             rows, seq = loop.ring.read_since(seq)
             if len(rows):
                 assert np.all(rows[:, ex] > 0.0)
@@ -412,9 +437,7 @@ class BlockingRig(SimRig):
 
 
 def _stalled_ms(reason: str) -> int:
-    import re
-
-    found = re.fullmatch(r"loop stalled (\d+) ms", reason)
+    found = re.match(r"loop stalled (\d+) ms", reason)  # then the likely cause
     assert found, reason
     return int(found.group(1))
 
@@ -456,11 +479,7 @@ def test_sigstop_of_the_loop_process_faults_naming_the_stall() -> None:
         proc.set_controller("joint_pd", {"kp": 1.0, "kd": 0.6})
         proc.set_reference({"kind": "sine", "amplitude": 0.3, "frequency_hz": 0.5})
         proc.run()
-        seq = 0
-        while True:  # wait for torque on the rig
-            rows, seq = proc.ring.read_since(seq)
-            if len(rows) and (rows[:, ix["torque"]] != 0).any():
-                break
+        seq = _spin_until(_torque_seen(proc.ring, ix["torque"]), 10.0, "torque on the rig")
         os.kill(proc.pid, signal.SIGSTOP)
         try:
             threading.Event().wait(1.0)  # the fault: the process stopped for 1 s
@@ -472,6 +491,9 @@ def test_sigstop_of_the_loop_process_faults_naming_the_stall() -> None:
         st = proc.status()
         assert st.mode == "FAULT" and st.alive
         assert 1000 <= _stalled_ms(st.reason) < 5000
+        # The reason names the likely cause with the load it measured (realtime.contention_note).
+        cause = r": likely CPU contention \(.*load \d+\.\d+, \d+ runnable"
+        assert re.search(cause, st.reason), st.reason
         mark = proc.ring.seq
         while proc.ring.seq < mark + 20:  # some cycles after the fault
             assert time.monotonic() < deadline
@@ -594,8 +616,9 @@ def test_process_validates_and_designs_in_the_parent() -> None:
             # A valid command needs the child: it times out, and status() still answers.
             with pytest.raises(LoopCommandError, match="did not answer"):
                 proc.set_reference({"kind": "step", "amplitude": 0.2})
+            # (stalled: no cycle for 0.1 s, so status() does not even ask the child)
             st = proc.status()
-            assert st.alive and "did not answer" in st.reason
+            assert st.alive and st.stalled and "stalled" in st.reason
         finally:
             os.kill(proc.pid, signal.SIGCONT)
         assert proc.set_controller("lqr", {"q_theta": 20.0})["gains"]["q_theta"] == 20.0
@@ -603,8 +626,7 @@ def test_process_validates_and_designs_in_the_parent() -> None:
         st = proc.status()
         assert st.controller["name"] == "lqr" and st.controller["gains"]["q_theta"] == 20.0
         proc.run(duration_s=0.3)
-        while proc.status().mode == "RUNNING":
-            pass
+        _spin_until(lambda: proc.status().mode != "RUNNING", 10.0, "the 0.3 s run's end")
         assert proc.status().reason == "run complete"
     finally:
         proc.shutdown()

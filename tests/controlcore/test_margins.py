@@ -22,6 +22,7 @@ from controlcore.controllers.strain_feedback import G_MAX, G_MIN, StrainFeedback
 from controlcore.estimation import Estimator
 from controlcore.margins import closed_loop, closed_loop_mode, margins
 from controlcore.model import FlexLinkModel
+from controlcore.params import FlexLinkParams
 from controlcore.references import Shaped, Step
 from controlcore.shaping import design_shaper
 from controlcore.signals import Reading, RefSample
@@ -83,15 +84,28 @@ def lifted_eigenvalues(
 
 
 def assert_same_spectrum(ours: np.ndarray, ref: np.ndarray) -> None:
-    """Every eigenvalue of ours away from 0 has a twin in the reference (and the radii agree).
+    """The two spectra are the same away from 0, checked both ways (and the radii agree).
 
-    The lifted model carries extra fine-step delay states with eigenvalue 0; they are left out.
-    Tolerance 1e-7: both are exact discretisations, they differ by rounding only.
+    The lifted model carries extra fine-step delay states with eigenvalue 0, and ours its
+    delay line (also 0); both are left out. Every eigenvalue of either has a twin in the
+    other, and they have as many: a missing or an extra pole fails. Tolerance 1e-7: both are
+    exact discretisations, they differ by rounding only.
     """
-    big = ours[np.abs(ours) > 1e-3]
-    for lam in big:
-        assert np.min(np.abs(ref - lam)) < 1e-7, lam
+    big_ours = ours[np.abs(ours) > 1e-3]
+    big_ref = ref[np.abs(ref) > 1e-3]
+    assert big_ours.size == big_ref.size, (big_ours.size, big_ref.size)
+    for lam in big_ours:
+        assert np.min(np.abs(big_ref - lam)) < 1e-7, lam
+    for lam in big_ref:
+        assert np.min(np.abs(big_ours - lam)) < 1e-7, lam
     assert np.max(np.abs(ours)) == pytest.approx(np.max(np.abs(ref)), abs=1e-9)
+
+
+def lifted_rho(plant: FlexLinkModel, form: LinearForm, delay_s: float, gain: float = 1.0) -> float:
+    """Spectral radius of the independent model at ``delay_s`` rounded to whole 20 µs steps."""
+    fine = 50
+    d = round(delay_s / (DT / fine)) * DT / fine
+    return float(np.max(np.abs(lifted_eigenvalues(plant, form, d, fine, gain))))
 
 
 CASES = [
@@ -193,6 +207,127 @@ def test_the_default_laws_keep_margins_at_the_rigs_delay(
     assert m.to_dict()["stable"] is True
 
 
+@pytest.mark.parametrize("name", ["strain_feedback", "passivity_pid", "lqr"])
+def test_the_default_laws_margins_are_edges_of_the_independent_model(
+    truth: FlexLinkModel, design: FlexLinkModel, name: str
+) -> None:
+    """At the rig's 1 ms the reported delay and gain margins are where the independent lifted
+    model (python-control c2d at 20 µs, the delay as whole fine steps) loses stability: stable
+    2 % inside, unstable 2 % outside (the edges are bisected to < 0.1 %, the fine grid
+    rounds the delay by ≤ 10 µs, under 0.3 % of a 4-8 ms margin)."""
+    ctrl = make_controller(name, model=design, delay_s=1e-3)
+    m = margins(truth, ctrl, 1000.0, 1e-3)
+    form = ctrl.linear_form()
+    assert m.stable and math.isfinite(m.delay_margin_s) and math.isfinite(m.gain_margin)
+    assert lifted_rho(truth, form, 0.98 * m.delay_margin_s) < 1.0
+    assert lifted_rho(truth, form, 1.02 * m.delay_margin_s) > 1.0
+    assert lifted_rho(truth, form, 1e-3, 0.98 * m.gain_margin) < 1.0
+    assert lifted_rho(truth, form, 1e-3, 1.02 * m.gain_margin) > 1.0
+    assert m.stable_gain_ranges == ((m.gain_margin_low, m.gain_margin),)
+    assert m.stable_delay_ranges_s == ((m.min_delay_s, m.delay_margin_s),)
+
+
+@pytest.mark.parametrize(
+    ("name", "k_max", "d_max"),
+    # issue 24: the paper's strain feedback at 1 ms is stable for k <= 0.35; its loops lose
+    # stability from 0.31 / 0.62 ms of delay (the table in docs/physics.md).
+    [("strain_feedback", 0.35, 0.31e-3), ("passivity_pid", 0.43, 0.62e-3)],
+)
+def test_an_unstable_loop_reports_where_it_would_be_stable(
+    truth: FlexLinkModel, design: FlexLinkModel, name: str, k_max: float, d_max: float
+) -> None:
+    """The paper's loops at 1 ms are unstable; instead of zeros the margins give the gain
+    factors and delays for which they would be stable, and the independent lifted model
+    agrees both ways: stable 2 % inside each edge, unstable 2 % outside, and unstable at the
+    operating point itself."""
+    ctrl = make_controller(name, model=design, estimate="filtered")
+    m = margins(truth, ctrl, 1000.0, 1e-3)
+    form = ctrl.linear_form()
+    assert not m.stable and lifted_rho(truth, form, 1e-3) > 1.0
+    ((k_lo, k_hi),) = m.stable_gain_ranges
+    assert k_lo == 0.0 and k_hi == pytest.approx(k_max, abs=0.01)
+    assert (m.gain_margin_low, m.gain_margin) == (k_lo, k_hi)
+    assert lifted_rho(truth, form, 1e-3, 0.98 * k_hi) < 1.0
+    assert lifted_rho(truth, form, 1e-3, 1.02 * k_hi) > 1.0
+    ((d_lo, d_hi),) = m.stable_delay_ranges_s
+    assert d_lo == 0.0 and d_hi == pytest.approx(d_max, abs=0.01e-3)
+    assert m.delay_margin_s == d_hi < 1e-3  # below the rig's delay: why it is unstable
+    assert lifted_rho(truth, form, 0.98 * d_hi) < 1.0
+    assert lifted_rho(truth, form, 1.02 * d_hi) > 1.0
+    d = m.to_dict()
+    assert d["stable_gain_ranges"] == [[0.0, k_hi]] and d["gain_margin"] == k_hi
+
+
+def _step_mode_from_a_rig_run(name: str, payload_kg: float) -> tuple[float, float]:
+    """The ringing pair a step puts most into the tip deflection (8-40 Hz band, ζ ≤ 0.5),
+    found without ``controlcore.margins``: the poles are the independent lifted model's, the
+    amplitudes a least-squares fit of λᵏ to the true tip deflection of a SimRig run (the real
+    controller's ``update``, 1 ms delay, sensors fine enough to be linear: 2³⁰ counts,
+    32-bit gauges)."""
+    truth = FlexLinkModel(FlexLinkParams.paper().replace(payload_mass=payload_kg), 5)
+    design = FlexLinkModel(FlexLinkParams.paper(), 3)  # the payload is unknown to the design
+    ctrl = make_controller(name, model=design, delay_s=1e-3)
+    lam = lifted_eigenvalues(truth, ctrl.linear_form(), 1e-3, 1)
+    lam = lam[(np.abs(lam) > 1e-3) & (lam.imag >= -1e-12)]
+    rig = SimRigConfig().updated(
+        {"delay_s": 1e-3, "payload_mass": payload_kg, "encoder_counts_per_rev": 2**30,
+         "adc_bits": 32}
+    ).build(1000.0, "virtual")  # fmt: skip
+    rig.configure()
+    rig.activate()
+    est, ref = Estimator(design, DT), Step(0.2)
+    c_tip = rig.model.output_matrix("tip_deflection")[0]
+    y = []
+    for _ in range(1500):
+        r = rig.read()
+        y.append(c_tip @ rig.true_state)
+        rig.write(ctrl.update(est.update(r), ref.evaluate(r.t)))
+        rig.advance(DT)
+    k0 = 10  # the input is constant from here on: the response is a sum of modes
+    k = np.arange(len(y) - k0)
+    cols, pairs = [np.ones(k.size)], []
+    for z in lam:
+        p = z**k
+        if z.imag > 1e-12:
+            pairs.append((z, len(cols)))
+            cols += [p.real, p.imag]
+        else:
+            cols.append(p.real)
+    basis = np.column_stack(cols)
+    coef, *_ = np.linalg.lstsq(basis, np.asarray(y[k0:]) / 0.2, rcond=1e-12)
+    assert np.max(np.abs(basis @ coef - np.asarray(y[k0:]) / 0.2)) < 1e-5  # the fit is exact
+    best = (0.0, math.nan, math.nan)
+    for z, j in pairs:
+        s = np.log(z) / DT
+        w, zeta = abs(s), -s.real / abs(s)
+        amp = abs(complex(coef[j], coef[j + 1]))
+        if 2 * math.pi * 8 <= w <= 2 * math.pi * 40 and zeta <= 0.5 and amp > best[0]:
+            best = (amp, w, zeta)
+    return best[1], best[2]
+
+
+@pytest.mark.parametrize("name", ["joint_pd", "strain_feedback", "passivity_pid", "lqr"])
+@pytest.mark.parametrize("payload_kg", [0.0, 0.05])
+def test_the_first_flexible_mode_is_the_one_the_reference_excites(
+    name: str, payload_kg: float
+) -> None:
+    """Issue 24: not the least-damped pole (~500 rad/s at ζ ≈ 0.0005 with a payload, 563.9
+    rad/s for joint PD without) but the pair a step excites in the tip: within 5 % of the one
+    found independently from a rig run. Nominal joint PD: docs/physics.md's 96.4 rad/s
+    (at 0 ms; 94.6 at 1 ms)."""
+    truth = FlexLinkModel(FlexLinkParams.paper().replace(payload_mass=payload_kg), 5)
+    ctrl = make_controller(name, model=FlexLinkModel(n_modes=3), delay_s=1e-3)
+    w, zeta = closed_loop_mode(truth, ctrl, 1000.0, 1e-3)
+    w_true, zeta_true = _step_mode_from_a_rig_run(name, payload_kg)
+    assert w == pytest.approx(w_true, rel=0.05)
+    assert 0.0 < zeta <= 0.5 and zeta == pytest.approx(zeta_true, abs=0.02)
+    assert w < 2 * math.pi * 40  # in the band, never the 90 Hz mode 4
+    if name == "joint_pd" and payload_kg == 0.0:
+        assert w == pytest.approx(96.4, rel=0.05)
+    if name == "joint_pd" and payload_kg > 0:
+        assert 72.0 <= w <= 81.0  # the issue's independent review: 72-81 rad/s
+
+
 def test_the_g_bound_is_the_sampled_loops_not_the_continuous_proofs(
     truth: FlexLinkModel, design: FlexLinkModel
 ) -> None:
@@ -271,7 +406,9 @@ def test_shapers_on_the_closed_loop_mode_remove_its_residual_vibration(
 ) -> None:
     """Issue 12 item 7: the default strain feedback's first flexible mode (measured 99.7 rad/s,
     ζ = 0.168, from the closed loop's eigenvalues) is the one to shape on; ZV and ZVD designed
-    there leave at most 20 % / 10 % of the unshaped residual of that mode. Measured on the sim
+    there leave at most 20 % / 10 % of the unshaped amplitude of that one mode. (This is the
+    mode's own amplitude, not the residual vibration a control engineer measures: that is
+    tests/controlcore/test_shaping.py, and much less flattering.) Measured on the sim
     rig: 2.8 % and 1.6 % (0.2 % and ≈ 0 % on the linear loop; the rest is encoder
     quantisation). All three are read at the same instant, just after the ZVD's last impulse,
     so the decay between is the same."""

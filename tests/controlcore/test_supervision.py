@@ -22,7 +22,11 @@ PAPER_FILTERED = {"kp": 3.0, "kv": 1.2, "g": 1.0, "estimate": "filtered"}
 STEP = {"kind": "step", "amplitude": 1.57}
 #: Every torque watchdog off: the twin run shows what the loop does when nothing stops it.
 WATCHDOGS_OFF = SafetyLimits(
-    oscillation_saturated_fraction=1.0, chatter_rms_nm=math.inf, thermal_time_constant_s=math.inf
+    oscillation_saturated_fraction=1.0,
+    chatter_rms_nm=math.inf,
+    thermal_time_constant_s=math.inf,
+    divergence_error_floor_rad=math.inf,
+    divergence_torque_floor_nm=math.inf,
 )
 
 

@@ -19,6 +19,8 @@ from browser_harness import (
     stop_server,
 )
 
+from devkit.cpus import suite_only
+
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
@@ -41,14 +43,24 @@ def browser(tmp_path_factory: pytest.TempPathFactory) -> Iterator[object]:
     if not Path(CHROMIUM).exists():
         pytest.skip(f"no chromium at {CHROMIUM}")
     sync_api = pytest.importorskip("playwright.sync_api")
-    with sync_api.sync_playwright() as pw:
-        b = pw.chromium.launch(
-            executable_path=str(niced_chromium(tmp_path_factory.mktemp("chromium"))),
-            args=CHROMIUM_ARGS,
-            headless=True,
-        )
+    # Playwright's driver and the browser start off the loop's CPU (suite_only; chromium is
+    # pinned by its launcher as well), as a student's browser runs on another machine.
+    with suite_only():
+        pw = sync_api.sync_playwright().start()
+        try:
+            b = pw.chromium.launch(
+                executable_path=str(niced_chromium(tmp_path_factory.mktemp("chromium"))),
+                args=CHROMIUM_ARGS,
+                headless=True,
+            )
+        except BaseException:
+            pw.stop()
+            raise
+    try:
         yield b
         b.close()
+    finally:
+        pw.stop()
 
 
 @pytest.fixture(scope="session")

@@ -19,9 +19,9 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from browser_harness import E2E_CHART_FPS, Server, save_readme_shot
+from browser_harness import E2E_CHART_FPS, Server
 
-from tests.server.server_harness import LECTURER_TOKEN
+from devkit.live_server import LECTURER_TOKEN
 
 pytest.importorskip("playwright.sync_api")
 from playwright.sync_api import Browser, Page, expect  # noqa: E402
@@ -103,11 +103,6 @@ def wait_server(api: httpx.Client, predicate: Any, timeout: float, what: str) ->
             )
         time.sleep(0.02)  # polling interval
     return time.monotonic() - start
-
-
-def loop_time_past(t: float) -> Any:
-    """A predicate: the loop's latest sample is later than ``t`` [s]."""
-    return lambda api: api.get("/api/state").json()["sample"]["t"] > t
 
 
 def view_pixels(page: Page) -> bytes:
@@ -276,20 +271,17 @@ def test_operator_runs_a_strain_feedback_step_a_viewer_sees_it(
     assert before_3d, "the first test of this module captures the 3D view at rest"
     t_before = operator.js("flexlab.ring.last('t')")
     kp = page.locator("#gain-form input[name='kp']")
-    # Live tuning while running. If this machine starves the loop into a FAULT before the
-    # change is applied, the change did not happen during a run: run again and retry.
-    for kp_live in (3.2, 3.3, 3.4):
-        phase("run")
-        run_id = start_run(operator, api)
-        phase("running: live kp")
-        kp.fill(str(kp_live))
-        kp.press("Enter")
-        expect(page.locator("#gain-status")).to_contain_text(f"kp = {kp_live} applied")
-        assert api.get("/api/controller").json()["gains"]["kp"] == kp_live
-        if server_mode(api) == "RUNNING":
-            break
-    else:
-        raise AssertionError("every run faulted before its live gain change was applied")
+    # Live tuning while running.
+    kp_live = 3.2
+    phase("run")
+    run_id = start_run(operator, api)
+    phase("running: live kp")
+    kp.fill(str(kp_live))
+    kp.press("Enter")
+    expect(page.locator("#gain-status")).to_contain_text(f"kp = {kp_live} applied")
+    assert api.get("/api/controller").json()["gains"]["kp"] == kp_live
+    state = api.get("/api/state").json()
+    assert state["mode"] == "RUNNING", (state["mode"], state["reason"])
     # The beam moves in the viser scene (BeamScene's state, what every client is sent).
     wait_server(api, lambda a: a.get("/api/viz").json()["hub_angle"] > 0.15, 20, "beam turned")
 
@@ -325,8 +317,7 @@ def test_operator_runs_a_strain_feedback_step_a_viewer_sees_it(
     (screenshots / "3d-before.png").write_bytes(before_3d)
     (screenshots / "3d-after-step.png").write_bytes(after_3d)
     drawn = api.get("/api/viz").json()["hub_angle"]
-    # (Where it is now: the step's 0.3 rad, or elsewhere if a starved loop FAULTed meanwhile
-    # and the hub coasted — either way turned, and drawn where the loop says it is.)
+    # Where it is now: turned by the step's 0.3 rad, and drawn where the loop says it is.
     now = api.get("/api/state").json()["sample"]["hub_angle"]
     assert abs(drawn) > 0.15 and abs(drawn - now) < 0.01
     # Still paused: the charts did not move on while the 3D view loaded.
@@ -337,8 +328,9 @@ def test_operator_runs_a_strain_feedback_step_a_viewer_sees_it(
     if notice.count():
         notice.first.dispatch_event("click")  # wherever the narrow view put it
     shot = screenshots / "02-operator-after-step.png"
+    # The README's docs/img/console.png is copied from this file by hand (never by a test).
     page.screenshot(path=str(shot))
-    save_readme_shot(shot)
+    assert shot.stat().st_size > 0
     page.click("#pause")  # live again
     expect(page.locator("#pause")).to_have_attribute("aria-pressed", "false")
     page.click("#view-toggle")  # 3D off again for the tests that follow
@@ -548,51 +540,37 @@ def test_layout_at_lecture_room_sizes(browser: Browser, server: Server, screensh
         c.close()
 
 
-def start_run(operator: Console, api: httpx.Client, attempts: int = 5) -> int:
-    """Press Run (from IDLE, resetting a FAULT or ESTOP first); returns the recorded run id.
+def start_run(operator: Console, api: httpx.Client) -> int:
+    """Press Run (from IDLE, stopping a run first); returns the recorded run id.
 
-    On this shared test machine the loop may be starved into a FAULT right at the start (the
-    supervisor counts overruns, or a long stall under torque bends the simulated beam too
-    far); then Run is pressed again, at most ``attempts`` times. Every such FAULT is reported
-    if none of the attempts keeps running.
+    The server runs the shipped safety limits: a FAULT or ESTOP fails the test, with its
+    reason (nothing here retries a faulted run).
     """
     page = operator.page
     token = operator.js("sessionStorage.getItem('flexlab.lease.token')")
     auth = {"Authorization": f"Bearer {token}"}
-    faults = []
-    for _ in range(attempts):
-        mode = server_mode(api)
-        if mode != "IDLE":
-            # Through the API: the page may not have seen the mode yet (its buttons follow it).
-            api.post("/api/stop" if mode == "RUNNING" else "/api/reset", headers=auth)
-            wait_server(api, lambda a: server_mode(a) == "IDLE", 10, "back to IDLE")
-        state = api.get("/api/state").json()
-        if abs(state["sample"]["hub_angle"]) > 3.0:
-            # After a FAULT the hub coasts on and may end beyond the ±2π limit, which no
-            # reset clears: rebuild the simulated rig (PUT /api/model), then let the loop run
-            # 1.5 s so that the rebuild's own overruns leave the supervisor's 1 s window.
-            r = api.put("/api/model", json={}, headers=auth)
-            assert r.status_code == 200, r.text
-            ready = api.get("/api/state").json()["sample"]["t"] + 1.5
-            wait_server(api, loop_time_past(ready), 20, "loop running after the rebuild")
-        page.click("#run")
-        wait_server(api, lambda a: server_mode(a) != "IDLE", 30, "run started")
-        # Run homes the arm first (RUNNING "homing", then IDLE "homed" for a moment, no
-        # recording yet), then starts the run, whose files the recorder opened beforehand.
-        wait_server(
-            api,
-            lambda a: (
-                (st := a.get("/api/state").json())["mode"] in ("FAULT", "ESTOP")
-                or (st["mode"] == "RUNNING" and st["run"].get("recorded_run_id") is not None)
-            ),
-            30,
-            "run recorded",
-        )
-        state = api.get("/api/state").json()
-        if state["mode"] == "RUNNING":
-            return int(state["run"]["recorded_run_id"])
-        faults.append(state["reason"])
-    raise AssertionError(f"every run faulted at once (loop starved?): {faults}")
+    state = api.get("/api/state").json()
+    assert state["mode"] in ("IDLE", "RUNNING"), state["reason"]
+    if state["mode"] == "RUNNING":
+        # Through the API: the page may not have seen the mode yet (its buttons follow it).
+        api.post("/api/stop", headers=auth)
+        wait_server(api, lambda a: server_mode(a) == "IDLE", 10, "back to IDLE")
+    page.click("#run")
+    wait_server(api, lambda a: server_mode(a) != "IDLE", 30, "run started")
+    # Run homes the arm first (RUNNING "homing", then IDLE "homed" for a moment, no
+    # recording yet), then starts the run, whose files the recorder opened beforehand.
+    wait_server(
+        api,
+        lambda a: (
+            (st := a.get("/api/state").json())["mode"] in ("FAULT", "ESTOP")
+            or (st["mode"] == "RUNNING" and st["run"].get("recorded_run_id") is not None)
+        ),
+        30,
+        "run recorded",
+    )
+    state = api.get("/api/state").json()
+    assert state["mode"] == "RUNNING", (state["mode"], state["reason"])
+    return int(state["run"]["recorded_run_id"])
 
 
 def test_space_bar_estop_stops_the_run_within_one_second(
@@ -630,6 +608,11 @@ def test_space_bar_estop_stops_the_run_within_one_second(
     row = page.locator(f"#runs-body tr[data-run-id='{run_id}']")
     expect(row.locator("td.run-end")).to_contain_text("E-STOP")
     assert server_mode(api) == "ESTOP"
+    # This test provoked the E-STOP: it leaves the rig as it found it (IDLE), through Reset.
+    token = operator.js("sessionStorage.getItem('flexlab.lease.token')")
+    r = api.post("/api/reset", headers={"Authorization": f"Bearer {token}"})
+    assert r.status_code == 200, r.text
+    wait_server(api, lambda a: server_mode(a) == "IDLE", 10, "IDLE after reset")
 
 
 def test_viewer_estop_button_stops_the_operators_run(

@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 from browser_harness import Server, start_server, stop_server
 
-from tests.server.server_harness import wait_run_closed
+from devkit.live_server import wait_run_closed
 
 pytest.importorskip("playwright.sync_api")
 from playwright.sync_api import Browser, Page, expect  # noqa: E402

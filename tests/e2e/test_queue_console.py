@@ -23,7 +23,7 @@ import pytest
 from browser_harness import Server, start_server, stop_server
 from playwright.sync_api import Browser, Page, expect
 
-from tests.server.server_harness import LECTURER_TOKEN
+from devkit.live_server import LECTURER_TOKEN
 
 # [s] one slot: short, so that the test sees it expire, and long enough for a loaded machine
 # (load 10-20 seen) to confirm, extend and run in it
@@ -352,11 +352,17 @@ def test_join_confirm_run_expire_handover_preempt_release(
     lp.check("#lecturer-maint-on")
     expect(ada.page.locator("#queue-state")).to_have_text("maintenance")
     expect(ada.page.locator("#queue-message")).to_contain_text("new beam at 11:00")
+    # Maintenance takes the rig from Bob (issue 26): he keeps the head of the queue.
+    expect(bob.page.locator("#queue-notice")).to_have_attribute("data-why", "maintenance")
+    bob.wait("document.body.dataset.queue === 'waiting'")
     expect(ada.page.locator("#lease-claim")).to_be_disabled()
     assert queue(rest)["message"] == "new beam at 11:00"
     lp.uncheck("#lecturer-maint-on")
     expect(ada.page.locator("#queue-state")).to_have_text("open")
     expect(ada.page.locator("#lease-claim")).to_be_enabled()
+    bob.wait("document.body.dataset.queue === 'offered'", timeout=15_000)  # first again
+    bob.page.click("#queue-confirm")
+    bob.wait("document.body.dataset.lease === 'mine'")
 
     phase("sessions")
     # --- the sessions log: the API and the lecturer's table agree with the story -------------
@@ -367,6 +373,7 @@ def test_join_confirm_run_expire_handover_preempt_release(
         ("Ada", "expired"),
         ("Bob", "preempted"),
         ("lecturer", "released"),
+        ("Bob", "preempted"),  # by the maintenance
         ("Bob", None),
     ], story
     assert [r["id"] for r in log[1]["runs"]] == [ada_run]

@@ -24,7 +24,7 @@ import httpx
 import pytest
 from browser_harness import E2E_CHART_FPS, Server
 
-from tests.server.server_harness import LECTURER_TOKEN, wait_for, wait_run_closed
+from devkit.live_server import LECTURER_TOKEN, wait_for, wait_run_closed
 
 pytest.importorskip("playwright.sync_api")
 from playwright.sync_api import Browser, Page, expect  # noqa: E402
@@ -49,33 +49,32 @@ def _record(
     """One step run to ``amplitude`` [rad] at 0.1 s; with ``changes`` a gain change ~0.6 s
     and a controller switch ~1.2 s in (their times do not matter: the recorder notes the row
     each took effect at)."""
-    for _ in range(3):  # a FAULT from a starved loop on a loaded machine: run again
-        if api.get("/api/state").json()["mode"] != "IDLE":
-            api.post("/api/reset", headers=auth)
-            wait_for(lambda: api.get("/api/state").json()["mode"] == "IDLE", 10, "IDLE")
-        r = api.put(
-            "/api/controller", json={"name": "joint_pd", "gains": {"kp": 2.0, "kd": 0.5}},
-            headers=auth,
-        )  # fmt: skip
+    # One run: a FAULT fails the test (no retries).
+    if api.get("/api/state").json()["mode"] != "IDLE":
+        api.post("/api/reset", headers=auth)
+        wait_for(lambda: api.get("/api/state").json()["mode"] == "IDLE", 10, "IDLE")
+    r = api.put(
+        "/api/controller", json={"name": "joint_pd", "gains": {"kp": 2.0, "kd": 0.5}},
+        headers=auth,
+    )  # fmt: skip
+    assert r.status_code == 200, r.text
+    step = {"kind": "step", "amplitude": amplitude, "start": 0.1}
+    r = api.put("/api/reference", json=step, headers=auth)
+    assert r.status_code == 200, r.text
+    r = api.post("/api/run", json={"duration_s": duration_s, "home": False}, headers=auth)
+    assert r.status_code == 200, r.text
+    run_id = int(r.json()["run_id"])
+    if changes:
+        t0 = _loop_t(api)
+        wait_for(lambda t0=t0: _loop_t(api) > t0 + 0.6, 10, "0.6 s into the run")
+        r = api.patch("/api/controller/gains", json={"gains": {"kp": 4.0}}, headers=auth)
         assert r.status_code == 200, r.text
-        step = {"kind": "step", "amplitude": amplitude, "start": 0.1}
-        r = api.put("/api/reference", json=step, headers=auth)
+        wait_for(lambda t0=t0: _loop_t(api) > t0 + 1.2, 10, "1.2 s into the run")
+        r = api.put("/api/controller", json={"name": "passivity_pid"}, headers=auth)
         assert r.status_code == 200, r.text
-        r = api.post("/api/run", json={"duration_s": duration_s, "home": False}, headers=auth)
-        assert r.status_code == 200, r.text
-        run_id = int(r.json()["run_id"])
-        if changes:
-            t0 = _loop_t(api)
-            wait_for(lambda t0=t0: _loop_t(api) > t0 + 0.6, 10, "0.6 s into the run")
-            r = api.patch("/api/controller/gains", json={"gains": {"kp": 4.0}}, headers=auth)
-            assert r.status_code == 200, r.text
-            wait_for(lambda t0=t0: _loop_t(api) > t0 + 1.2, 10, "1.2 s into the run")
-            r = api.put("/api/controller", json={"name": "passivity_pid"}, headers=auth)
-            assert r.status_code == 200, r.text
-        meta = wait_run_closed(api, run_id, timeout=30)
-        if meta["end_reason"] == "run complete":
-            return run_id
-    raise AssertionError(f"no run completed: {meta}")
+    meta = wait_run_closed(api, run_id, timeout=30)
+    assert meta["end_reason"] == "run complete", (meta["end_reason"], meta["faults"])
+    return run_id
 
 
 class RunFile:

@@ -3,117 +3,25 @@ polling, the rig-under-test view). The serial benchmark uses ``EmulatorProcess``
 
 from __future__ import annotations
 
-import collections
-import json
-import os
-import queue
-import subprocess
-import sys
-import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 import pytest
 
 from controlcore.signals import Reading
-from hw.base import HardwareBackend
+from devkit.emulator import EmulatorProcess
+from hw.base import BackendState, HardwareBackend
+from hw.serial_rig import SerialRig
 from hw.sim import SimRig
 
 SERIAL_RATE_HZ = 500  # the serial path's loop rate in these tests (the issue asks >= 500 Hz)
 
 
 # --- the emulator in its own process -----------------------------------------------------------
-class EmulatorProcess:
-    """An emulator in its own process (its own GIL), driven over its stdin/stdout
-    (``python -m hw.emulator``, the CLI behind ``flexlab emulator``).
-
-    >>> emu = EmulatorProcess("/tmp/flexlink0", rate_hz=500)   # doctest: +SKIP
-    >>> emu.port, emu.command("corrupt 10")["ok"]               # doctest: +SKIP
-    """
-
-    def __init__(
-        self,
-        link: str | os.PathLike[str],
-        *,
-        rate_hz: int = 1000,
-        args: tuple[str, ...] = (),
-        rt_priority: int | None = 10,
-        timeout_s: float = 20.0,
-        python: str = sys.executable,
-    ) -> None:
-        self.link = Path(link)
-        self.timeout_s = timeout_s
-        cmd = [python, "-m", "hw.emulator", "--link", str(self.link), "--rate", str(rate_hz)]
-        cmd.append("--exit-on-eof")
-        if rt_priority is not None:
-            cmd += ["--rt-priority", str(rt_priority)]
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parents[2])
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-        self.proc = subprocess.Popen(
-            [*cmd, *args],
-            env=env,
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            bufsize=1,
-        )
-        self._lines: queue.Queue[str | None] = queue.Queue()
-        self._stderr: collections.deque[str] = collections.deque(maxlen=50)
-        threading.Thread(target=self._pump, args=(self.proc.stdout, True), daemon=True).start()
-        threading.Thread(target=self._pump, args=(self.proc.stderr, False), daemon=True).start()
-        first = self._next_line()
-        self.port = first.strip()
-
-    def _pump(self, stream: TextIO, is_stdout: bool) -> None:
-        for line in stream:
-            (self._lines.put if is_stdout else self._stderr.append)(line)
-        if is_stdout:
-            self._lines.put(None)
-
-    def _next_line(self) -> str:
-        try:
-            line = self._lines.get(timeout=self.timeout_s)
-        except queue.Empty:
-            raise TimeoutError(f"emulator did not answer within {self.timeout_s} s") from None
-        if line is None:
-            raise RuntimeError("emulator exited: " + "".join(self._stderr))
-        return line
-
-    def command(self, line: str) -> dict[str, Any]:
-        """Send one control line; returns its JSON reply."""
-        assert self.proc.stdin is not None
-        self.proc.stdin.write(line.strip() + "\n")
-        self.proc.stdin.flush()
-        return json.loads(self._next_line())
-
-    def status(self) -> dict[str, Any]:
-        return self.command("status")
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                self.command("quit")
-                self.proc.wait(timeout=5)
-            except (OSError, TimeoutError, RuntimeError, subprocess.TimeoutExpired, ValueError):
-                self.proc.kill()
-                self.proc.wait(timeout=5)
-        for stream in (self.proc.stdin, self.proc.stdout, self.proc.stderr):
-            if stream is not None:
-                try:
-                    stream.close()
-                except OSError:
-                    pass
-
-    def __enter__(self) -> EmulatorProcess:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+# One definition, shared with the serial benchmark (bench/ may not import tests/).
 
 
 def wait_until(pred: Callable[[], bool], timeout_s: float, what: str) -> None:
@@ -246,6 +154,46 @@ class Lockstep:
     def close(self) -> None:
         self.rig.close()
         self.emu.stop()
+
+
+class LossyLockstepRig(SerialRig):
+    """A lockstep ``SerialRig`` whose ``advance`` also accepts a SAMPLE lost on the wire, so a
+    virtual-time ``ControlLoop`` runs through a silenced or corrupting emulated board.
+
+    ``advance`` moves the driver's clock one step, then waits, by event, for the device to
+    answer the last COMMAND or for proof (the emulator's muted/corrupted counters, read under
+    its lock) that the answer was lost, as ``Lockstep.step`` does. Clock first: the answer is
+    the sample of the tick one period after the command, so it arrives (is dated) at that
+    tick, and a fresh reading is 0 s old when the loop reads it.
+    """
+
+    def __init__(self, emu: Any, **kw: Any) -> None:
+        super().__init__(emu.port, lockstep=True, **kw)
+        self.emu = emu
+        self._losses = 0
+
+    def _wire_losses(self) -> int:
+        return int(self.emu.tx_corrupted + self.emu.tx_muted)
+
+    def _do_write(self, torque_nm: float) -> None:
+        with self.emu.lock:
+            self._losses = self._wire_losses()
+        super()._do_write(torque_nm)
+
+    def advance(self, dt: float) -> None:
+        self._clock.advance(dt)  # type: ignore[attr-defined]
+        seq = self.last_command_seq
+        if self.state is BackendState.ACTIVE and seq is not None:
+
+            def outcome() -> str | None:
+                with self.emu.lock:
+                    if self._wire_losses() > self._losses:
+                        return "lost"
+                    return "answered" if self.emu.core.cmd_seq == seq else None
+
+            wait_until(lambda: outcome() is not None, 5.0, "the device to answer a COMMAND")
+            if outcome() == "answered":
+                wait_until(lambda: self.wait_echo(0.0) is not None, 5.0, "its SAMPLE")
 
 
 # --- realtime tests on a shared machine ------------------------------------------------------

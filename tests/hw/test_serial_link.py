@@ -83,7 +83,7 @@ def realtime_on_a_fresh_rig(
     realtime(attempt, 1.0 / SERIAL_RATE_HZ)
 
 
-def test_silence_flags_the_reading_within_two_periods_and_zeroes_the_device(
+def test_silence_is_ridden_through_then_flagged_past_the_bound_and_zeroes_the_device(
     emu: EmulatorProcess,
 ) -> None:
     """Real time; the exact period-by-period version is in test_serial_lockstep.py."""
@@ -131,19 +131,21 @@ def silence_run(rig: SerialRig, emu: EmulatorProcess) -> tuple[list[str], Timing
     emu.command("silence off")
     rig.configure()
     assert not rig.read().status & DeviceStatus.STALE
-    # Timing: FAULT-worthy (STALE is in UNUSABLE_STATUS) once a sample is older than
-    # stale_after (1.5 periods), so a repeated sample ran unflagged only within that time of
-    # the last fresh one — one cycle at the nominal pace (more only if the pacer caught up
-    # on a late cycle) — and the flag came within two periods of the last fresh sample; the
-    # device applied the safe command on receipt.
+    # Timing: a late or lost frame is ridden through (the repeated sample is returned
+    # unflagged) until the newest sample is older than stale_after_s (20 ms: FAULT-worthy,
+    # STALE is in UNUSABLE_STATUS). So unflagged repeats ran only within that time of the last
+    # fresh read, and the flag came within one period more (the next read) of it; the device
+    # applied the safe command on receipt.
     failures = []
     if last_repeat_t is not None and last_repeat_t - last_fresh_t > rig.stale_after_s + SLACK_S:
         failures.append(
             f"{repeats} unflagged repeats, the last "
             f"{(last_repeat_t - last_fresh_t) * 1e3:.1f} ms after the last fresh sample"
         )
-    if flagged_t - last_fresh_t > 2 * period + SLACK_S:
+    if flagged_t - last_fresh_t > rig.stale_after_s + period + SLACK_S:
         failures.append(f"flagged {(flagged_t - last_fresh_t) * 1e3:.1f} ms after the last sample")
+    if repeats < round(rig.stale_after_s / period) - 2:  # ridden through, not flagged at once
+        failures.append(f"only {repeats} repeats ridden through before the flag")
     if zero_t - flagged_t > transit + SLACK_S:
         failures.append(f"device zero {(zero_t - flagged_t) * 1e3:.1f} ms after the flag")
     return failures, timing
@@ -196,7 +198,7 @@ def test_late_frames_are_counted_and_flagged(emu: EmulatorProcess) -> None:
 def latency_run(rig: SerialRig, emu: EmulatorProcess) -> tuple[list[str], Timing]:
     start(rig, cycles=100)
     healthy = rig.link_stats
-    emu.command("latency 0.02")  # 10 periods
+    emu.command("latency 0.04")  # 20 periods, twice the 20 ms staleness bound
     stale = 0
     for _ in paced(rig.period_s, 100):
         stale += bool(rig.read().status & DeviceStatus.STALE)
@@ -206,10 +208,12 @@ def latency_run(rig: SerialRig, emu: EmulatorProcess) -> tuple[list[str], Timing
     new_samples = stats["samples"] - healthy["samples"]
     assert new_samples >= 50  # frames kept coming, just old
     # Judged per read on the newest sample (a bunch delivered together counts once): with
-    # 20 ms of delay nearly every read that got anything got something late.
+    # 40 ms of delay nearly every read that got anything got something late.
     assert late >= 30
-    assert stats["delay_excess_max_s"] >= 0.015
-    assert stale >= 90  # data 10 periods old is not fit to control with
+    assert stats["delay_excess_max_s"] >= 0.035
+    # Data 40 ms old is past the bound: not fit to control with (the first 20 ms of reads
+    # still ride through on the last timely sample, so about 90 of the 100 reads are flagged).
+    assert stale >= 80
     timing = Timing.measure(paced(rig.period_s, 0), emu, rig)
     emu.command("latency 0")
     fresh = 0
@@ -222,7 +226,7 @@ def latency_run(rig: SerialRig, emu: EmulatorProcess) -> tuple[list[str], Timing
     failures = []
     if healthy["late"]:
         failures.append(f"{healthy['late']} late frames on the healthy link")
-    if fresh < 135:  # 10 periods to drain the 20 ms queue, then all fresh
+    if fresh < 125:  # 20 periods to drain the 40 ms queue, then all fresh
         failures.append(f"only {fresh} of 150 reads fresh after the latency went")
     timing.host_late_s = pacer.max_late_s
     return failures, timing

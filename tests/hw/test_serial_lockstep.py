@@ -2,8 +2,9 @@
 
 Same pty, same pyserial, same driver as on a real link; only the clocks are stepped, so the
 period-level claims are checked exactly rather than within a scheduling slack: a silent link
-is flagged on the second read after its last sample, a lost (corrupted) sample alone never
-makes a reading stale, and every corrupted frame is rejected and counted.
+is ridden through until its last sample is older than the 20 ms bound and flagged on the
+next read, a lost (corrupted) sample alone never makes a reading stale, and every corrupted
+frame is rejected and counted.
 """
 
 from __future__ import annotations
@@ -62,15 +63,30 @@ def test_each_corrupted_frame_is_rejected_counted_and_never_makes_a_reading_stal
     assert ls.rig.state is BackendState.ACTIVE
 
 
-def test_silence_is_flagged_on_the_second_read_and_the_device_gets_zero(ls: Lockstep) -> None:
+def test_silence_is_ridden_through_to_the_bound_then_flagged_and_the_device_gets_zero(
+    ls: Lockstep,
+) -> None:
     for _ in range(10):
         ls.step(0.5)
     assert ls.emu.core.output_torque_nm == 0.5
+    before = ls.rig.link_stats
     ls.emu.set_silent(True)
-    first = ls.step(0.5)  # one period without a sample: a repeat, still usable
-    assert not first.status & DeviceStatus.STALE
-    second = ls.step(0.5)  # two periods: STALE (unusable → the supervisor faults)
-    assert second.status & DeviceStatus.STALE and second.seq == first.seq
+    bound = round(ls.rig.stale_after_s / ls.period_s)  # 20 ms = 10 periods at 500 Hz
+    assert bound == 10
+    ridden = [ls.step(0.6) for _ in range(bound)]
+    # Up to the bound every read returns the last sample again, unflagged (its age is 1 to
+    # 10 periods, not over 20 ms), and the commands go through: a late or lost frame is
+    # ridden through, not answered with zero torque.
+    assert all(not r.status & DeviceStatus.STALE for r in ridden)
+    assert len({r.seq for r in ridden}) == 1
+    ls.device_processed_last_command()
+    assert ls.emu.core.output_torque_nm == pytest.approx(0.6)
+    stats = ls.rig.link_stats
+    assert stats["repeated_reads"] - before["repeated_reads"] == bound  # each step reads last
+    assert stats["age_max_s"] == pytest.approx(ls.rig.stale_after_s, abs=1e-9)
+    assert stats["stale_reads"] == 0
+    flagged = ls.step(0.6)  # 11 periods: over the bound, STALE (unusable: the loop faults)
+    assert flagged.status & DeviceStatus.STALE and flagged.seq == ridden[0].seq
     # The driver sent 0 N m with that read and sends 0 whatever it is asked from then on;
     # the device (mute, not deaf) applied it before its next tick.
     ls.device_processed_last_command()
@@ -80,7 +96,7 @@ def test_silence_is_flagged_on_the_second_read_and_the_device_gets_zero(ls: Lock
     assert ls.emu.core.output_torque_nm == 0.0
     assert ls.rig.link_stats["writes_suppressed"] >= 1
     # Silent for lost_after_s (0.1 s = 50 periods): the device is lost, ERROR.
-    steps = 3
+    steps = bound + 2
     with pytest.raises(DeviceLostError, match="silent"):
         while steps < 100:
             steps += 1

@@ -1,5 +1,5 @@
-"""Fixtures for the server tests (see ``server_harness``): one real server for the session,
-and the fixed-seed fuzz run started beside them."""
+"""Fixtures for the server tests (see ``server_harness``): clients of the session's one real
+server (``live``, in tests/conftest.py), and the fixed-seed fuzz run started beside them."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from typing import Any
 
 import httpx
 import pytest
-from server_harness import LECTURER_TOKEN, LiveServer, start_server
+from server_harness import LECTURER_TOKEN, LiveServer
 
 FUZZ_TEST = "test_fuzz_all_phases"
 
@@ -34,17 +34,6 @@ def _fuzz_beside_the_server_tests(
 def background_fuzz(_fuzz_beside_the_server_tests: Any) -> Any:
     assert _fuzz_beside_the_server_tests is not None, f"{FUZZ_TEST} was not collected"
     return _fuzz_beside_the_server_tests
-
-
-@pytest.fixture(scope="session")
-def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
-    """One server shared by the server tests (viser on, ephemeral ports)."""
-    # Leases here must outlive a slow module on a loaded machine (expiry has its own test
-    # and server in test_lease_restart.py).
-    server = start_server(tmp_path_factory.mktemp("data"), lease_ttl_s="600")
-    yield server
-    code = server.stop()
-    assert code == 0, (server.data_dir / "server.log").read_text(errors="replace")[-3000:]
 
 
 @pytest.fixture

@@ -1,11 +1,8 @@
 """Bad input on every endpoint: a 4xx naming the field, never a 500, and the loop keeps running.
 
 All of these are sent *while a run is in progress*; after each the run is still RUNNING with
-the same controller and reference, and the loop's sample counter still advances.
-
-The one exception allowed is the supervisor faulting the run for loop *overruns*: this 2-core
-machine is shared with other jobs, and a deadline missed because the OS scheduled something
-else is not caused by the request. The fixture then starts the run again for the next case.
+the same controller and reference, and the loop's sample counter still advances. The server
+runs the shipped safety limits: a FAULT fails the test, with its reason.
 """
 
 from __future__ import annotations
@@ -142,11 +139,7 @@ def test_bad_input_is_refused_with_its_field(
     running: httpx.Client, method: str, path: str, body: Any, status: int, field: str | None
 ) -> None:
     before = running.get("/api/state").json()
-    if before["mode"] != "RUNNING":
-        assert "overrun" in before["reason"], before["reason"]
-        running.post("/api/reset")
-        assert running.post("/api/run").status_code == 200
-        before = running.get("/api/state").json()
+    assert before["mode"] == "RUNNING", before["reason"]
     if isinstance(body, str):
         r = running.request(method, path, content=body.encode(), headers=J)
     elif body is None:
@@ -159,7 +152,7 @@ def test_bad_input_is_refused_with_its_field(
     if field is not None:
         assert err["field"] == field, err
     after = running.get("/api/state").json()
-    assert after["mode"] == "RUNNING" or "overrun" in after["reason"], after["reason"]
+    assert after["mode"] == "RUNNING", after["reason"]
     _assert_cycling(running, before["sample_seq"])
     assert after["controller"] == before["controller"]
     assert after["reference"] == before["reference"]
@@ -173,15 +166,9 @@ def test_valid_but_not_while_running_is_409(
     running: httpx.Client, method: str, path: str, body: dict[str, Any]
 ) -> None:
     """A second run, or a model change, while a run is going: 409, and the run goes on."""
-    for _attempt in range(3):
-        state = running.get("/api/state").json()
-        if state["mode"] != "RUNNING":  # faulted by a starved loop (see the module docstring)
-            running.post("/api/reset")
-            running.post("/api/run")
-        r = running.request(method, path, json=body)
-        after = running.get("/api/state").json()
-        if r.status_code == 409 or "overrun" not in after["reason"]:
-            break
+    state = running.get("/api/state").json()
+    assert state["mode"] == "RUNNING", state["reason"]
+    r = running.request(method, path, json=body)
     assert r.status_code == 409, r.text
     assert r.json()["code"] == "conflict"
     _assert_still_running(running)
@@ -239,7 +226,7 @@ def test_stream_refuses_bad_decimation(live: LiveServer) -> None:
 
 def _assert_still_running(client: httpx.Client) -> None:
     state = client.get("/api/state").json()
-    assert state["mode"] == "RUNNING" or "overrun" in state["reason"], state["reason"]
+    assert state["mode"] == "RUNNING", state["reason"]
 
 
 def _assert_cycling(client: httpx.Client, seq: int, timeout: float = 2.0) -> None:

@@ -36,15 +36,12 @@ def _children(pid: int) -> list[int]:
 
 
 def _loop_pid(server: LiveServer) -> int:
-    """The loop process: the server's only multiprocessing child besides the resource tracker
-    (the simulation worker is not pre-started in these servers)."""
-    found = []
-    for pid in _children(server.proc.pid):
-        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-        if "spawn_main" in cmd:
-            found.append(pid)
-    assert len(found) == 1, found
-    return found[0]
+    """The loop process, as the rig core's E-STOP listener names it (the server's other
+    multiprocessing child), checked to be a child of the server."""
+    url = httpx.get(server.url + "/api/health", timeout=10.0).json()["estop"]["http"]
+    pid = httpx.get(url, timeout=10.0).json()["loop_pid"]
+    assert pid in _children(server.proc.pid), (pid, _children(server.proc.pid))
+    return pid
 
 
 def _operator(server: LiveServer) -> httpx.Client:
@@ -90,8 +87,9 @@ def test_loop_killed_mid_run_is_reported_everywhere_and_reset_restores(
         run_id = r.json()["run_id"]
         os.kill(_loop_pid(server), signal.SIGKILL)
         # The stream closes with a reason (1011), it does not go silent.
+        deadline = time.monotonic() + 30.0
         with pytest.raises(ConnectionClosed) as closed:
-            while True:
+            while time.monotonic() < deadline:
                 ws.recv(timeout=5)
     assert closed.value.rcvd is not None and closed.value.rcvd.code == 1011
     assert closed.value.rcvd.reason.startswith("control loop down")
@@ -139,8 +137,8 @@ def test_loop_killed_mid_run_is_reported_everywhere_and_reset_restores(
                  and m["status"] != "finishing" and m)  # fmt: skip
     assert meta["status"] == "faulted", meta
     assert meta["faults"], meta
-    # The kill's reason, unless this loaded machine stalled the loop into FAULT just before.
-    assert meta["end_reason"] == h["reason"] or "stalled" in meta["end_reason"], meta
+    # The kill's reason: no other FAULT came first.
+    assert meta["end_reason"] == h["reason"], meta
 
     r = op.post("/api/reset")
     assert r.status_code == 200 and r.json()["mode"] == "IDLE", r.text

@@ -30,10 +30,8 @@ def test_full_flow_csv_equals_stream(live: LiveServer, operator: httpx.Client) -
         assert started["mode"] == "RUNNING"
         meta = wait_run_closed(operator, run_id)
         stream.wait_for_seq(meta["end_seq"])
-    # A run cut short by the supervisor (this shared 2-core machine can starve the loop) must
-    # say so; the recording must hold it faithfully either way.
-    completed = meta["end_reason"] == "run complete"
-    assert completed or meta["faults"], meta["end_reason"]
+    # The shipped limits: a FAULT here is a failure (its reason in the message).
+    assert meta["end_reason"] == "run complete", (meta["end_reason"], meta["faults"])
     assert meta["controller"]["name"] == "joint_pd"
     assert meta["reference"]["amplitude"] == 0.3
     for key in ("model", "backend", "software_version", "loop_timing", "metrics", "faults"):
@@ -66,12 +64,11 @@ def test_full_flow_csv_equals_stream(live: LiveServer, operator: httpx.Client) -
     assert meta["cycles_skipped"] == skipped
     mode = data[:, header.index("mode")]
     assert (mode[:-1] == 1).all() and mode[-1] != 1  # RUNNING rows, then the first one after
-    if completed:
-        assert mode[-1] == 0
-        t = data[:, header.index("t")]
-        # 1 s of loop time, from the loop's clock: the last RUNNING row is before it, the end
-        # row is the cycle that saw it elapse (skipped deadlines may leave a gap before it).
-        assert t[-2] - t[0] < 1.0 <= t[-1] - t[0] + 1e-9
+    assert mode[-1] == 0
+    t = data[:, header.index("t")]
+    # 1 s of loop time, from the loop's clock: the last RUNNING row is before it, the end
+    # row is the cycle that saw it elapse (skipped deadlines may leave a gap before it).
+    assert t[-2] - t[0] < 1.0 <= t[-1] - t[0] + 1e-9
     # The server builds the run's binary column file as it closes the run (after its final
     # status; polled): the same numbers as the CSV served above.
     sidecar = live.data_dir / f"run-{run_id:06d}" / "samples.columns.npy"
@@ -87,21 +84,19 @@ def test_run_stopped_by_operator(live: LiveServer, operator: httpx.Client) -> No
     operator.put(
         "/api/reference", json={"kind": "sine", "amplitude": 0.2617, "frequency_hz": 0.318}
     )
-    run_id = operator.post("/api/run").json()["run_id"]
+    r = operator.post("/api/run")
+    assert r.status_code == 200, r.text  # (a FAULT while homing: its reason)
+    run_id = r.json()["run_id"]
     time.sleep(0.5)  # let the run last a while (not a synchronisation)
     r = operator.post("/api/stop")
     assert r.status_code == 200
     meta = wait_run_closed(operator, run_id)
-    # A loaded 2-core machine may stall the loop into FAULT first: the record must say so.
-    if r.json()["mode"] != "IDLE":
-        assert meta["status"] == "faulted" and meta["faults"], meta
-        return
+    assert r.json()["mode"] == "IDLE", (r.json(), meta["end_reason"], meta["faults"])
     assert meta["status"] == "stopped" and meta["end_reason"] == "stop", meta
-    if meta["end_reason"] == "stop":
-        # 0.5 s of wall time: executed or skipped, the cycles cover it (a loaded machine
-        # skips deadlines rather than run late)
-        assert meta["rows_recorded"] + meta["cycles_skipped"] > 450, meta
-        assert "tracking_hub_angle" in meta["metrics"]
+    # 0.5 s of wall time: executed or skipped, the cycles cover it (a loaded machine
+    # skips deadlines rather than run late)
+    assert meta["rows_recorded"] + meta["cycles_skipped"] > 450, meta
+    assert "tracking_hub_angle" in meta["metrics"]
 
 
 def test_stream_rate_gaps_and_decimation(live: LiveServer) -> None:
@@ -152,8 +147,7 @@ def test_lab_client_run_step_and_stream(live: LiveServer) -> None:
         client.acquire_lease("notebook")
         client.reset()
         run = client.run_step(0.3, duration_s=0.5, controller="joint_pd", gains={"kp": 2.0})
-        # complete, unless a loaded machine stalled the loop into FAULT: then the record says so
-        assert run.meta["status"] == "complete" or run.meta["faults"], run.meta
+        assert run.meta["status"] == "complete", (run.meta["end_reason"], run.meta["faults"])
         assert run.meta["controller"]["gains"]["kp"] == 2.0
         assert run["hub_angle"].shape == run.t.shape
         assert run["reference"][-2] == 0.3

@@ -35,8 +35,6 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
         tmp_path_factory.mktemp("home"),
         lease_ttl_s="600",
         viser="false",
-        loop_limits='{"max_stall_s": 2.0, "max_overruns_per_second": 900, '
-        '"max_consecutive_overruns": 200}',
     )
     yield live
     assert live.stop() == 0, live.tail()

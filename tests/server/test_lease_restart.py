@@ -93,7 +93,7 @@ def test_viewer_estop_without_lease(server: LiveServer) -> None:
     url = server.url
     with LabClient(url) as op:
         op.acquire_lease("operator")  # heartbeats in the background
-        op.reset()  # an earlier run may have been faulted by a starved loop
+        assert op.state().mode == "IDLE"
         op.set_controller("open_loop", profile="constant", amplitude=0.05)  # a gentle push
         run_id = op.run().run_id
         assert run_id is not None
@@ -109,9 +109,9 @@ def test_viewer_estop_without_lease(server: LiveServer) -> None:
         assert HTTP.post(url + "/api/reset").status_code == 401  # the viewer cannot reset
         meta = op.wait_for_run(run_id).model_dump()
         assert meta["faults"], "the run must record why it ended"
-        if meta["faults"][0]["to"] == "ESTOP":  # (not cut short by an overrun fault before)
-            assert meta["end_reason"] == "emergency stop"
-            assert meta["mode_after"] == "ESTOP"
+        assert meta["faults"][0]["to"] == "ESTOP", meta["faults"]  # no FAULT came first
+        assert meta["end_reason"] == "emergency stop"
+        assert meta["mode_after"] == "ESTOP"
         assert op.reset().mode == "IDLE"
 
 
@@ -182,8 +182,8 @@ def test_restart_keeps_runs(server: LiveServer, data_dir: Path) -> None:
         assert done_id is not None
         op.wait_for_run(done_id)
         meta = HTTP.get(f"{url}/api/runs/{done_id}").json()
+        assert meta["end_reason"] == "run complete", (meta["end_reason"], meta["faults"])
         csv = HTTP.get(f"{url}/api/runs/{done_id}/data.csv").text
-        op.reset()  # a stall on a loaded machine may have faulted the first run
         cut_id = op.run().run_id
         time.sleep(0.3)  # record something before the crash
         server.proc.send_signal(signal.SIGKILL)

@@ -14,13 +14,14 @@ import sys
 from collections.abc import Iterator
 
 import httpx
+import numpy as np
 import pytest
 from server_harness import ROOT, LiveServer, start_server
 
 from controlcore.experiment import ExperimentSpec, run_experiment
 from controlcore.simrig import SimRigConfig
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]  # the CLI runs: 600 s bound
 
 CONTROLLER = {"name": "strain_feedback", "gains": {"kp": 3.0, "kv": 1.2, "g": 1.0}}
 REFERENCES = {
@@ -95,7 +96,18 @@ def test_cli_metrics_for_every_reference_kind(cli_metrics: dict[str, dict]) -> N
     """Issue 14 item 3: sine, square and chirp runs get tracking metrics (no metrics_error)."""
     for kind in ("sine", "square", "chirp"):
         tracking = cli_metrics[kind]["metrics"]["tracking_hub_angle"]
+        # A hub that never moves has gain 0 (and an error as large as the reference): the
+        # law must follow. Seen 0.49 (square, its fundamental) to 1.03 (sine) at 0.8 Hz.
+        assert 0.3 < tracking["gain"] < 1.5, (kind, tracking)
         assert 0.0 < tracking["rms_error"] < 0.5, (kind, tracking)
+    # The sine's error below the error of not moving at all: the reference's own rms over
+    # the run (A sin(2 pi f t) on the 1 ms grid, computed here, not by the code under test).
+    t = np.arange(round(DURATION_S * 1000)) * 1e-3
+    sine = REFERENCES["sine"]
+    still = float(
+        np.sqrt(np.mean((sine["amplitude"] * np.sin(2 * np.pi * sine["frequency_hz"] * t)) ** 2))
+    )
+    assert cli_metrics["sine"]["metrics"]["tracking_hub_angle"]["rms_error"] < 0.8 * still
     step = cli_metrics["step"]["metrics"]["step_hub_angle"]
     # A 0.5 rad step under strain feedback ends near its target within 1.4 s.
     assert abs(cli_metrics["step"]["metrics"]["final_hub_angle_rad"] - 0.5) < 0.05, step

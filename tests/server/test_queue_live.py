@@ -130,6 +130,10 @@ def run_status(url: str, run_id: int) -> str:
 
 def start_run(url: str, token: str) -> int:
     assert HTTP.post(url + "/api/reset", headers=bearer(token)).status_code == 200
+    # A small step: the slot-end homing back from it is short (~1 s), so the handover times
+    # below measure the queue, not a homing move from the default 1.57 rad.
+    ref = {"kind": "step", "amplitude": 0.1}
+    assert HTTP.put(url + "/api/reference", json=ref, headers=bearer(token)).status_code == 200
     r = HTTP.post(url + "/api/run", headers=bearer(token), json={})
     assert r.status_code == 200, r.text
     return int(r.json()["run_id"])
@@ -280,10 +284,13 @@ def test_lecturer_moves_pause_extend_maintenance(url: str) -> None:
         assert r.status_code == 503 and "changing the beam" in r.json()["message"]
         snap = queue(url)
         assert snap["maintenance"] and snap["message"] == "changing the beam"
-        assert HTTP.post(url + "/api/queue/skip", headers=LECT).json()["name"] == "Gus"
+        # Maintenance takes the rig from Gus, who keeps the head of the queue.
+        assert snap["holder"] is None
+        assert [w["name"] for w in snap["waiting"]] == ["Gus", "Jo", "Hal", "Ivy"]
     finally:
         beat.stop()
-    assert sessions(url)["Gus"]["ended"] == "skipped"
+    gus = sessions(url)["Gus"]
+    assert gus["ended"] == "preempted" and gus["detail"] == "maintenance: changing the beam"
 
 
 def test_every_change_by_a_non_holder_is_refused(url: str) -> None:
@@ -305,9 +312,12 @@ def test_every_change_by_a_non_holder_is_refused(url: str) -> None:
             "/api/controller": {"name": "joint_pd", "gains": {"kp": 1.0, "kd": 0.1}},
             "/api/controller/gains": {"gains": {"kp": 1.0}},
         }
-        # Open to everyone by design: e-stop, the offline simulation, taking a free lease,
-        # and your own place in the queue (join, leave, confirm).
+        # Open to everyone by design: e-stop, the offline analyses on a copy of the rig
+        # (simulation, identification, gain maps: an identification of the live rig needs
+        # the lease, test_identify_api), taking a free lease, and your own place in the queue
+        # (join, leave, confirm).
         anyone = {("post", "/api/estop"), ("post", "/api/simulate"), ("post", "/api/lease"),
+                  ("post", "/api/identify"), ("post", "/api/maps"),
                   ("post", "/api/queue"), ("delete", "/api/queue"),
                   ("post", "/api/queue/confirm")}  # fmt: skip
         calls = [
@@ -440,6 +450,9 @@ def test_restart_keeps_queue_sessions_and_runs(tmp_path: Path) -> None:
         tokens = {name: join(url, name)["token"] for name in ("Quin", "Rae", "Sol")}
         HTTP.post(url + "/api/queue/move", json={"name": "Sol", "position": 1}, headers=LECT)
         assert holder(queue(url)) == "Pat"
+        # The queue is written behind the change (server.classroom.persist): the crash comes
+        # once health says every write is done.
+        wait_for(lambda: HTTP.get(url + "/api/health").json()["storage"]["pending_writes"] == 0)
     finally:
         srv.proc.send_signal(signal.SIGKILL)  # a crash: no shutdown at all
         srv.proc.wait(10)
@@ -454,8 +467,9 @@ def test_restart_keeps_queue_sessions_and_runs(tmp_path: Path) -> None:
         assert snap["you"]["position"] == 2  # Rae's browser token survived the restart
         pat = sessions(url)["Pat"]
         assert pat["ended"] == "interrupted" and [r["id"] for r in pat["runs"]] == [run_id]
-        # The run survived, closed (complete, or faulted by an overrun on a loaded machine).
-        assert HTTP.get(f"{url}/api/runs/{run_id}").json()["status"] in ("complete", "faulted")
+        # The run survived, closed complete (a FAULT fails the test, with its reason).
+        closed = HTTP.get(f"{url}/api/runs/{run_id}").json()
+        assert closed["status"] == "complete", (closed["end_reason"], closed["faults"])
         assert run_id in [r["id"] for r in HTTP.get(f"{url}/api/runs").json()]
         assert HTTP.post(url + "/api/queue/confirm", headers=bearer(tokens["Sol"])).is_success
     finally:

@@ -204,7 +204,8 @@ def test_pause_freezes_and_maintenance_closes(q: ClassQueue, clock: Clock) -> No
     beat(q, clock, a["token"], clock.t + 1 + CFG.handover_s)
     assert q.snapshot()["holder"] is None  # no offers under maintenance
     q.set_maintenance(LECTURER, False)
-    assert q.snapshot()["holder"]["name"] == "Bob"
+    # Maintenance took the rig from Alice and kept her at the head: she is offered first.
+    assert q.snapshot()["holder"]["name"] == "Alice"
 
 
 def test_preempt_and_release(q: ClassQueue, clock: Clock) -> None:
@@ -418,23 +419,27 @@ def test_preempt_and_a_direct_take_wait_for_the_stop(q: ClassQueue, clock: Clock
 
 def test_a_failing_database_never_fails_the_queue(tmp_path: Path, clock: Clock) -> None:
     """The lab database loses its tables under the server (a real SQLite error, not a stand-in):
-    joins, offers and slot ends go on in memory, the snapshot says so; it recovers after."""
+    joins, offers and slot ends go on in memory, the snapshot says so; once the tables are
+    back, everything done meanwhile is written, in order."""
     from sqlalchemy import text
 
-    from server.classroom.sql_store import GuardedStore
+    from server.classroom.persist import BackgroundStore
 
-    engine = make_engine(default_url(tmp_path))
-    migrate(engine)
-    q = ClassQueue(CFG, lecturer_token=LECTURER, clock=clock, store=GuardedStore(SqlStore(engine)))
+    store = BackgroundStore(default_url(tmp_path), clock=clock)
+    engine = store.engine
+    assert engine is not None and not store.degraded
+    q = ClassQueue(CFG, lecturer_token=LECTURER, clock=clock, store=store)
     a = q.join("Alice")
+    assert store.flush(5.0)
     with engine.begin() as db:
         db.execute(text("ALTER TABLE queue_entries RENAME TO gone"))
         db.execute(text("ALTER TABLE session_runs RENAME TO gone_runs"))
-    b = q.join("Bob")  # saving the queue fails
+    b = q.join("Bob")  # saving the queue fails (in the writer thread)
     assert b["position"] == 1
+    assert not store.flush(0.5)  # nothing goes through: the writer retries
     assert "saving the queue" in q.snapshot()["store_error"]
     q.confirm(a["token"])
-    q.note_run(3, "Alice")  # filing the run fails too
+    q.note_run(3, "Alice")  # filing the run waits too
     q.leave(a["token"])
     clock.t += CFG.handover_s
     assert q.snapshot()["holder"]["name"] == "Bob"
@@ -442,5 +447,10 @@ def test_a_failing_database_never_fails_the_queue(tmp_path: Path, clock: Clock) 
         db.execute(text("ALTER TABLE gone RENAME TO queue_entries"))
         db.execute(text("ALTER TABLE gone_runs RENAME TO session_runs"))
     q.join("Cy")
+    assert store.flush(10.0)
     assert q.snapshot()["store_error"] is None
-    assert [(r.name, r.ended) for r in q.store.sessions()] == [("Alice", "left"), ("Bob", None)]
+    recs = store.sessions()
+    assert [(r.name, r.ended) for r in recs] == [("Alice", "left"), ("Bob", None)]
+    assert recs[0].runs[0]["id"] == 3  # filed once the table was back
+    store.close()
+

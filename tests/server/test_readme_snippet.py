@@ -11,6 +11,7 @@ import re
 from collections.abc import Iterator
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 from server_harness import ROOT, LiveServer, start_server
@@ -31,6 +32,13 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
     server = start_server(tmp_path_factory.mktemp("readme"))
     yield server
     server.stop()
+
+
+def test_a_fresh_server_offers_the_tours_step(live: LiveServer) -> None:
+    # The console's first Run must move the arm: the tour's (and the paper's Fig. 9) 1.57 rad
+    # step, not a 0 rad step whose field contradicts its "default 1.57" help.
+    ref = httpx.get(live.url + "/api/reference", timeout=10).json()
+    assert ref["kind"] == "step" and ref["amplitude"] == 1.57
 
 
 def test_readme_snippet_prints_settling_and_the_peak_deflection(live: LiveServer) -> None:

@@ -15,8 +15,8 @@ from pathlib import Path
 import httpx
 import pytest
 
+from devkit.live_server import LECTURER_TOKEN, start_server, wait_for
 from tests.server.recorded_runs import RunSpec, write_runs
-from tests.server.server_harness import LECTURER_TOKEN, start_server, wait_for
 
 LECTURER = {"Authorization": f"Bearer {LECTURER_TOKEN}"}
 STUDENT = {"Authorization": "Bearer not-the-lecturer"}

@@ -3,7 +3,7 @@
 One server on loopback with the setting on. A run is written into its data directory before it
 starts (``recorded_runs``), so the replayed rows are known from the CSV alone; a live step run
 is recorded by the server itself and its CSV is what the viewers must have seen. Scripted
-viewers (``tests/viz_viewers.py``) talk viser's websocket through the server's relay.
+viewers (``devkit/viewers.py``) talk viser's websocket through the server's relay.
 """
 
 from __future__ import annotations
@@ -22,13 +22,13 @@ from typing import Any
 import httpx
 import pytest
 
+from devkit.live_server import LiveServer, start_server, wait_for, wait_run_closed
+from devkit.viewers import Viewer, decode_viser_frame
 from server.config import Settings
 from server.lab import Lab
 from server.viz import BeamScene
 from tests.server.recorded_runs import RunSpec, write_runs
-from tests.server.server_harness import LiveServer, start_server, wait_for, wait_run_closed
 from tests.server.test_replay_api import csv_rows, row_at
-from tests.viz_viewers import Viewer, decode_viser_frame
 
 TAG = "fedcba9876543210fedcba9876543210"  # the page's view tag (32 hex digits, like the console)
 
@@ -165,7 +165,7 @@ def test_a_viewer_sees_the_beam_follow_a_step_run(
         # The hub orientations the viewer got are rows of the run's CSV: the child drew the
         # loop's own rows.
         matched = drawn_rows(viewer, recorded, want=10, timeout=10.0)
-        assert meta["end_reason"] == "run complete" or meta["faults"], meta["end_reason"]
+        assert meta["end_reason"] == "run complete", (meta["end_reason"], meta["faults"])
         # 10 distinct frames of a 1.5 s run (drawn at up to 30/s), reaching up the step.
         assert max(matched) > 0.1, sorted(matched)
     finally:
@@ -265,8 +265,10 @@ def test_after_a_loop_restart_the_child_reads_the_new_ring(
 ) -> None:
     server, client = served
     scene_pid = client.get("/api/viz").json()["scene_pid"]
-    loops = spawned_children(server.proc.pid) - {scene_pid}
-    assert len(loops) == 1, loops
+    listener = httpx.get(client.get("/api/health").json()["estop"]["http"], timeout=10).json()
+    # The server's spawned children: the scene, the E-STOP listener and the loop.
+    loops = spawned_children(server.proc.pid) - {scene_pid, listener["listener_pid"]}
+    assert loops == {listener["loop_pid"]}, (loops, listener)
     old_t = client.get("/api/viz").json()["t"]
     assert old_t > 1.0  # the first loop has run for a while (the runs above)
     os.kill(loops.pop(), signal.SIGKILL)

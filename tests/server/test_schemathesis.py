@@ -47,11 +47,8 @@ MIN_CASES = 1000
 # - GET /api/queue is a long poll: a generated wait_s holds a case (and a worker) up to 30 s.
 EXCLUDED_OPERATIONS = ("release_lease_api_lease_delete", "read_queue_api_queue_get")
 
-# A 503 {"code": "loop_down"} is the server's documented answer while the loop process is
-# down. On a loaded 2-core machine an e-stop whose acknowledgement misses its 0.5 s bound
-# kills the loop process on purpose (controlcore.loop_process.estop); that is load, not a bug,
-# and every such case is listed in the test output. Any other 5xx fails.
-TOLERATED = re.compile(r'^\[503\][^\n]*\n\s*\n\s*`\{"code":"loop_down"', re.M)
+# Nothing is tolerated: any 5xx (a 503 included), schema mismatch or transport error fails
+# the run, and so does a non-zero exit of the CLI.
 
 
 #: Niceness of the background run (its server, loop and CLI): it takes the CPU the other
@@ -162,7 +159,7 @@ def _run_cli(
         f"--seed={seed}",
         "--workers=2",
         # Generous: a loaded machine has answered a simple GET in seconds. A transport
-        # timeout is reported as an error, which the parse below does not count as a 5xx.
+        # timeout is an error, and fails the run like a 5xx.
         "--request-timeout=60",
         "--suppress-health-check=all",
         "--generation-database=none",
@@ -217,15 +214,12 @@ def _check(run: FuzzRun, *, seed: int) -> None:
         else ""
     )
     blocks = [b for b in re.split(r"\n_{5,} .+ _{5,}\n", failures)[1:] if b.strip()]
-    real = [b for b in blocks if "Server error" not in b or not TOLERATED.search(b)]
-    # Transport timeouts/resets on a loaded machine are errors, not 5xx answers.
-    real = [b for b in real if not re.search(r"(?i)timed? ?out|Connection (reset|refused)", b)]
-    tolerated = len(blocks) - len(real)
-    if tolerated:
-        print(f"{tolerated} tolerated (loop_down 503 or transport timeout) cases")
-    assert not real, f"seed={seed}\n" + "\n".join(real)
+    assert not blocks, f"seed={seed}\n" + "\n".join(blocks)
+    # The CLI's own verdict too: it fails on whatever the parse above may not know.
+    assert run.returncode == 0, f"seed={seed}: exit {run.returncode}\n" + text[-5000:]
 
 
+@pytest.mark.timeout(1900)  # waits for the background run (its own 1800 s bound)
 def test_fuzz_all_phases(background_fuzz: BackgroundFuzz) -> None:
     """Fixed seed: >= 1,000 cases over all phases; no 5xx, every response matches its schema."""
     _check(background_fuzz.result(timeout_s=1800), seed=CI_SEED)
@@ -242,6 +236,7 @@ def deep_only(request: pytest.FixtureRequest) -> None:
 
 
 @pytest.mark.fuzz_deep
+@pytest.mark.timeout(1900)
 def test_fuzz_deep(deep_only: None, fuzz_server: LiveServer, token: str, tmp_path: Path) -> None:
     """Random seed (printed for replay with ``--seed``) and many more cases."""
     seed = random.randrange(2**31)

@@ -4,14 +4,15 @@ Each ``flexlab serve`` claims a CPU for its loop process with a lock file per CP
 drops the lock when the holder exits). Two servers started here share one lock directory (a
 temporary one, so that a server running elsewhere on this machine cannot take part). On a
 2-core machine only CPU 1 is ever given to a loop (CPU 0 keeps the servers' own threads), so
-the second server runs its loop unpinned and says whose loop holds the CPU; on a larger
-machine both are pinned, to different CPUs. Either way both run a step at the same time to
-the end, with no fault, and a server started after the first stopped gets the freed CPU.
+the second server runs its loop best-effort (on the CPUs no loop holds, never beside the first
+loop) and says whose loop holds the CPU; on a larger machine both are pinned, to different
+CPUs. ``GET /api/health`` reports the isolation in force. Either way both run a step at the
+same time to the end, with no fault, and a server started after the first stopped gets the
+freed CPU.
 """
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -19,6 +20,8 @@ from pathlib import Path
 import httpx
 import pytest
 from server_harness import LiveServer, start_server, wait_run_closed
+
+from devkit.cpus import MACHINE_CPUS
 
 STEP = {"kind": "step", "amplitude": 0.5}
 
@@ -57,7 +60,7 @@ def _step(live: LiveServer) -> dict:
 
 def test_the_two_loops_are_never_pinned_to_the_same_cpu(servers: list[LiveServer]) -> None:
     first, second = (_health(live) for live in servers)
-    loop_cpus = len(os.sched_getaffinity(0)) - 1  # CPU 0 is never given to a loop
+    loop_cpus = len(MACHINE_CPUS) - 1  # CPU 0 is never given to a loop
     if loop_cpus >= 2:
         assert first["loop_cpu"] is not None and second["loop_cpu"] is not None, (first, second)
         assert first["loop_cpu"] != second["loop_cpu"], (first, second)
@@ -67,6 +70,13 @@ def test_the_two_loops_are_never_pinned_to_the_same_cpu(servers: list[LiveServer
         # The note names the CPU and the process whose loop holds it.
         note = second["loop_cpu_note"]
         assert f"cpu {first['loop_cpu']}" in note and f"pid {servers[0].proc.pid}" in note, note
+        assert "best-effort" in note, note
+        one, two = first["loop_isolation"], second["loop_isolation"]
+        assert one["level"] == "server" and one["loop_cpus"] == [first["loop_cpu"]], one
+        assert one["server_kept_off"] == [first["loop_cpu"]], one
+        assert two["level"] == "best_effort", two
+        assert first["loop_cpu"] not in two["loop_cpus"], two  # never beside the first loop
+        assert two["server_kept_off"] == [first["loop_cpu"]], two
 
 
 def test_both_servers_run_a_step_at_the_same_time_without_a_fault(

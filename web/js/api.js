@@ -29,6 +29,16 @@ export class ApiError extends Error {
   }
 }
 
+/** This tab's own random id (kept in its sessionStorage for as long as the tab lives). */
+function tabId() {
+  let id = sessionStorage.getItem("flexlab-tab");
+  if (!id) {
+    id = Array.from(crypto.getRandomValues(new Uint8Array(16)), (b) => b.toString(16).padStart(2, "0")).join("");
+    sessionStorage.setItem("flexlab-tab", id);
+  }
+  return id;
+}
+
 export class Api {
   constructor(base = "") {
     this.base = base;
@@ -52,6 +62,7 @@ export class Api {
     const headers = { Accept: "application/json" };
     if (body !== undefined) headers["Content-Type"] = "application/json";
     if (auth && this.token) headers.Authorization = `Bearer ${this.token}`;
+    headers["X-Flexlab-Tab"] = tabId(); // a revoke's rejoin block follows this tab, not the name
     const ctl = new AbortController();
     const timer = setTimeout(() => ctl.abort(), timeoutMs);
     let res;

@@ -34,7 +34,7 @@ export class ControllerPanel {
     this.form = null;
     this.show(current);
     state.controller = current;
-    this.showMargins(current.margins);
+    this.showMargins(current.margins, current.margins_matched);
   }
 
   /** Ask the server for the live controller's margins again (after any change). */
@@ -42,13 +42,15 @@ export class ControllerPanel {
     const seq = (this.marginSeq = (this.marginSeq || 0) + 1);
     try {
       const current = await this.ctx.api.get("/api/controller", { auth: false });
-      if (seq === this.marginSeq) this.showMargins(current.margins);
+      if (seq === this.marginSeq) this.showMargins(current.margins, current.margins_matched);
     } catch {
       /* the margins inform; a failed read leaves the last ones shown */
     }
   }
 
-  showMargins(m) {
+  /** `m`: the live pair (designed on the design model, run on the rig); `matched` (only when
+   * the design model differs from the rig's truth): the same law designed on the truth. */
+  showMargins(m, matched) {
     const box = $("#controller-margins");
     if (!m || m.error || m.stable === undefined) {
       box.textContent = m && m.error ? `margins: ${m.error}` : "";
@@ -57,13 +59,21 @@ export class ControllerPanel {
     }
     const ms = (s) => (s === null || s === undefined ? "∞" : `${(1000 * s).toFixed(2)} ms`);
     const holds = m.stable && (m.delay_margin_s === null || m.delay_margin_s >= m.delay_s);
-    const mode = m.first_flexible_mode;
+    const summary = (x) => {
+      const mode = x.first_flexible_mode;
+      return (
+        (x.stable ? "stable" : `unstable (|λ| ${x.spectral_radius.toFixed(5)})`) +
+        ` · tolerates up to ${ms(x.delay_margin_s)}` +
+        (x.gain_margin ? ` · gain margin ${x.gain_margin.toFixed(2)}` : "") +
+        (mode ? ` · first flexible mode ${mode.frequency_hz.toFixed(2)} Hz, ζ ${mode.zeta.toFixed(3)}` : "")
+      );
+    };
+    const known = matched && matched.stable !== undefined;
     box.textContent =
-      `Sampled loop on this rig (${ms(m.delay_s)} delay): ` +
-      (m.stable ? "stable" : `unstable (|λ| ${m.spectral_radius.toFixed(5)})`) +
-      ` · tolerates up to ${ms(m.delay_margin_s)}` +
-      (m.gain_margin ? ` · gain margin ${m.gain_margin.toFixed(2)}` : "") +
-      (mode ? ` · first flexible mode ${mode.frequency_hz.toFixed(2)} Hz, ζ ${mode.zeta.toFixed(3)}` : "");
+      `Sampled loop on this rig (${ms(m.delay_s)} delay)` +
+      (known ? ", designed on the design model" : "") +
+      `: ${summary(m)}` +
+      (known ? ` — designed on the rig's true parameters: ${summary(matched)}` : "");
     box.classList.toggle("margin-bad", !holds);
     box.dataset.holds = String(holds);
   }

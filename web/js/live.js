@@ -78,7 +78,8 @@ export class LivePanel {
     this.stream = new LiveStream(wsUrl, {
       onFrame: (frame) => this.onFrame(frame),
       onStatus: (connected) => {
-        $("#stream-state").textContent = connected ? "live" : "reconnecting…";
+        const via = this.stream.stats.via === "bus" ? " (bus)" : "";
+        $("#stream-state").textContent = connected ? `live${via}` : "live view reconnecting";
         $("#stream-state").className = connected ? "conn ok" : "conn bad";
       },
     });

@@ -5,10 +5,12 @@
 import { createContext } from "./context.js";
 import { ControllerPanel } from "./controller.js";
 import { toast } from "./dom.js";
+import { IdentifyPanel } from "./identify.js";
 import { bindEstopKey } from "./keyboard.js";
 import { LeasePanel } from "./lease.js";
 import { LecturerPanel } from "./lecturer.js";
 import { LivePanel } from "./live.js";
+import { MapsPanel } from "./maps.js";
 import { ModelPanel } from "./model.js";
 import { OverlayPanel } from "./overlay.js";
 import { FramePacer, VIEW_FPS_MAX } from "./pacer.js";
@@ -43,6 +45,8 @@ const model = new ModelPanel(ctx);
 const overlay = new OverlayPanel(ctx);
 const replay = new ReplayPanel(ctx, { columns: () => live.chartKeys() }); // before the 3D view: its view tag
 const view3d = new View3dPanel(ctx, { pacer, pageFps: () => live.stats.pageFps });
+const identify = new IdentifyPanel(ctx);
+const maps = new MapsPanel(ctx);
 const poller = new StatePoller(ctx);
 
 // For tests and for the curious (window.flexlab in the browser's console).
@@ -51,7 +55,8 @@ window.flexlab = {
   stats: live.stats,
   pacer,
   ring: live.ring,
-  panels: { live, queue, lecturer, lease, controller, reference, run: runPanel, runs, model, view3d, overlay, replay },
+  panels: { live, queue, lecturer, lease, controller, reference, run: runPanel, runs, model, view3d, overlay, replay, identify, maps },
+  maps: () => maps.snapshot(),
   replay: () => replay.status(),
   overlay: () => overlay.snapshot(),
   bus,
@@ -59,6 +64,10 @@ window.flexlab = {
   maxAbs: (field) => live.maxAbs(field),
   drawMsMedian: () => live.drawMsMedian(),
 };
+
+// The rig's bus (stream.js, bus.js): its state, events and pose reach the panels like a poll's.
+const BUS_EVENTS = { state: "state", events: "bus-event", scene: "pose" };
+window.addEventListener("flexlab-bus", (e) => bus.emit(BUS_EVENTS[e.detail.stream], e.detail.message));
 
 /** What the server offers beyond the basics, from its OpenAPI document. */
 function capabilities(openapi) {
@@ -106,6 +115,7 @@ async function main() {
   await lecturer.restore(); // before the first queue answer: it is asked with the lecturer token
   await queue.start();
   await Promise.all([loadControls(), model.load(), runs.load(), poller.start()]);
+  maps.load().catch((err) => toast(explain(err)));
   replay.start();
   window.addEventListener("resize", () => {
     if (runs.plot.series.length) runs.plot.draw();

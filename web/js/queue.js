@@ -162,19 +162,32 @@ export class QueuePanel {
     } else {
       this.stopFlash();
     }
-    if (role === "operator") this.notice(null);
+    if (role === "operator") {
+      // The previous slot's end could not home the rig (a FAULT or an E-STOP): say so.
+      const after = q.rig_after_slot;
+      if (was !== "operator" && after && !after.homed && after.mode && after.mode !== "IDLE" && after.mode !== "RUNNING") {
+        this.notice(`The rig is in ${after.mode}${after.mode_reason ? ` (${after.mode_reason})` : ""}: it could not be homed after the last slot. Press Reset rig before your first run.`, "rig-fault");
+      } else {
+        this.notice(null);
+      }
+    }
     if (leaving || role === "lecturer" || was === "lecturer") return;
     const lecturerHolds = q.holder && q.holder.role === "lecturer";
     const late = (deadline) => deadline !== null && performance.now() > deadline - 1500;
     if (was === "operator") {
-      if (role === "waiting" && lecturerHolds) {
+      if (role === "waiting" && q.maintenance) {
+        this.notice(
+          `The rig went into maintenance${q.message ? ` (${q.message})` : ""}: your run was stopped. You keep your place at the head of the queue and are offered the rig first when maintenance ends.`,
+          "maintenance",
+        );
+      } else if (role === "waiting" && lecturerHolds) {
         this.notice(
           "The lecturer took the rig: your run was stopped. You keep your place at the head of the queue and get the rig back when the lecturer hands it back.",
           "preempted",
         );
       } else if (late(this.lastSlotDeadline)) {
         this.notice(
-          "Your slot is over: time is up. Your run was stopped and the rig is homed for the next student. Join the queue again for another slot.",
+          "Your slot is over: time is up. Your run was stopped and the rig is being stopped and homed for the next student. Join the queue again for another slot.",
           "expired",
         );
       } else {
@@ -218,6 +231,9 @@ export class QueuePanel {
     const parts = [];
     if (q.maintenance) parts.push(`Closed for maintenance${q.message ? `: ${q.message}` : ""}. Nobody can join until the lecturer reopens it.`);
     if (q.paused) parts.push("Paused by the lecturer: every clock is stopped and no turn is offered.");
+    // The lab database refuses (read-only, full, locked, damaged): the queue runs in memory.
+    if (q.store_error) parts.push(`Storage problem (${q.store_error}): the queue is kept in memory and saved once storage is back; runs may be refused.`);
+    document.body.dataset.storage = q.store_error ? "degraded" : "ok";
     msg.textContent = parts.join(" ");
     msg.hidden = parts.length === 0;
     document.body.dataset.queueState = q.maintenance ? "maintenance" : q.paused ? "paused" : "open";

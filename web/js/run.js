@@ -7,12 +7,32 @@
 import { $, toast } from "./dom.js";
 
 const ESTOP_HOLD_MS = 1500; // the banner keeps showing a local E-STOP over older stream samples
+const ESTOP_DIRECT_TIMEOUT_MS = 2000; // the rig core answers within 0.5 s (or kills the loop)
+
+/**
+ * Press the rig core's own E-STOP listener (GET /api/health names it: estop.http). It bypasses
+ * the web server, so a busy or frozen server cannot delay it. A "simple" cross-origin POST (no
+ * body, no custom header): no preflight, and the listener allows any origin.
+ */
+export async function pressDirect(url) {
+  const ctl = new AbortController();
+  const timer = setTimeout(() => ctl.abort(), ESTOP_DIRECT_TIMEOUT_MS);
+  try {
+    const res = await fetch(url, { method: "POST", mode: "cors", cache: "no-store", keepalive: true, signal: ctl.signal });
+    if (!res.ok) throw new Error(`HTTP ${res.status}`);
+    return await res.json();
+  } finally {
+    clearTimeout(timer);
+  }
+}
 
 export class RunPanel {
   constructor(ctx, { beforeRun }) {
     this.ctx = ctx;
     this.beforeRun = beforeRun; // async () => bool: the reference was applied
     this.estopShownUntil = 0;
+    this.estopUrl = null; // the rig core's own E-STOP URL, from /api/health
+    this.learnEstopUrl();
     $("#run").addEventListener("click", () => this.run());
     $("#stop").addEventListener("click", () => this.command("/api/stop"));
     $("#reset").addEventListener("click", () => this.command("/api/reset"));
@@ -27,6 +47,16 @@ export class RunPanel {
       }
     });
     ctx.bus.on("state", (s) => this.fromState(s));
+  }
+
+  async learnEstopUrl() {
+    try {
+      const health = await this.ctx.api.get("/api/health", { auth: false, timeoutMs: 5000 });
+      this.estopUrl = health?.estop?.http || null;
+    } catch {
+      this.estopUrl = null; // the API path still works; asked again after the next press
+    }
+    document.body.dataset.estopPath = this.estopUrl ? "direct" : "api"; // for tests and support
   }
 
   holdingEstop() {
@@ -93,15 +123,18 @@ export class RunPanel {
 
   async estop() {
     // Anyone may stop the rig: no lease needed, and it goes out before anything else.
+    // Two paths at once: the rig core's own listener first (it never waits on the web
+    // server), and the API as well (it also works where the listener cannot be reached).
     const { api, explain, bus } = this.ctx;
+    const direct = this.estopUrl ? pressDirect(this.estopUrl) : Promise.reject(new Error("no direct path"));
     const sent = api.post("/api/estop", undefined, { auth: Boolean(api.token), timeoutMs: 3000 });
     this.estopShownUntil = performance.now() + ESTOP_HOLD_MS;
     this.setMode("ESTOP", "e-stop pressed here");
-    try {
-      await sent;
-    } catch (err) {
-      toast(`E-STOP not confirmed by the server: ${explain(err)}`);
+    const [viaRig, viaApi] = await Promise.allSettled([direct, sent]);
+    if (viaRig.status === "rejected" && viaApi.status === "rejected") {
+      toast(`E-STOP not confirmed by the server: ${explain(viaApi.reason)}`);
     }
+    if (viaRig.status === "rejected") this.learnEstopUrl();
     bus.emit("poll");
   }
 }

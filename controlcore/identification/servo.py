@@ -16,8 +16,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import least_squares
 
-from .model import FlexLinkModel
-from .params import FlexLinkParams
+from ..model import FlexLinkModel
+from ..params import FlexLinkParams
 
 __all__ = ["servo_frequencies_hz", "fit_servo_rig", "ServoRigFit"]
 

@@ -1,6 +1,6 @@
 """Serve the app on a listening socket inherited as a file descriptor (used by the fixtures).
 
-    python tests/server/serve_fd.py <fd>      settings from FLEXLAB_* environment variables
+    python devkit/serve_fd.py <fd>         settings from FLEXLAB_* environment variables
 
 Imports live inside ``main()``: the loop and simulation processes are spawned, and a spawned
 child re-imports this file as its ``__mp_main__`` — it should not pay for FastAPI and uvicorn.
