@@ -256,6 +256,9 @@ class LoopProcess:
     estop_listen:
         ``(host, port)``: also start the rig core's HTTP E-STOP listener there (port 0: any
         free port; ``estop_listener.port`` says which). None: no listener.
+    best_effort_stall_s:
+        [s] the stall limit when no CPU could be claimed (best effort); None keeps the
+        limits' own.
     isolate_cpu:
         Give the loop a CPU no other FlexLink loop holds (``realtime.claim_cpu``): the child
         pins itself there (and raises its priority where allowed), and the calling thread —
@@ -272,6 +275,7 @@ class LoopProcess:
         start_timeout_s: float = 30.0,
         isolate_cpu: bool = False,
         estop_listen: tuple[str, int] | None = None,
+        best_effort_stall_s: float | None = None,
         **loop_kwargs: Any,
     ) -> None:
         loop_kwargs.setdefault("spin_s", 1.0 / loop_kwargs.get("rate_hz", 1000.0))
@@ -300,6 +304,15 @@ class LoopProcess:
         self._lost_exit: int | None = None  # how the child was ending at that moment
         self._stopping = False
         self._claim = realtime.claim_cpu() if isolate_cpu else realtime.CpuClaim(None, "off")
+        if best_effort_stall_s is not None and self._claim.level == "best_effort":
+            # No CPU of its own: the loop shares one, and the pinned loop's stall limit would
+            # fault it on any busy moment. The caller says how long a stall may be then (the
+            # lab: the simulated rig only, which runs in lockstep and invents no physics).
+            limits = loop_kwargs.get("limits")
+            own = loop_kwargs.get("max_stall_s") or (limits.max_stall_s if limits else 0.0)
+            stall = max(best_effort_stall_s, float(own))
+            loop_kwargs["max_stall_s"] = stall
+            self._claim.note += f"; best effort: stall limit {stall * 1e3:g} ms"
         self._undo_pin: Callable[[], None] = lambda: None
         if self._claim.keep_off:  # before any child starts: each inherits it
             self._undo_pin = realtime.keep_caller_off(self._claim.keep_off)

@@ -63,6 +63,7 @@ except importlib.metadata.PackageNotFoundError:  # pragma: no cover - running fr
 #: (~0.15 ms here) while leaving the core to others most of the period. Spinning the whole
 #: period made the loop worse on a busy 2-core machine (the scheduler penalises a CPU hog).
 _PROCESS_SPIN_S = 3e-4
+_BEST_EFFORT_STALL_S = 0.05  # [s] a simulated rig's loop with no CPU of its own
 _SCENE_RETRY_S = 5.0  # [s] between attempts to restart a dead 3D view process
 
 
@@ -151,6 +152,10 @@ class Lab:
                 isolate_cpu=s.loop_isolate_cpu,
                 limits=self._limits(),
                 estop_listen=(s.host, s.estop_port),
+                # Without a CPU of its own, the simulated rig (lockstep: a late cycle slows
+                # its time, it invents no physics) tolerates stalls up to the device
+                # watchdog's 50 ms; a physical rig keeps the shipped limit.
+                best_effort_stall_s=_BEST_EFFORT_STALL_S if s.backend == "sim" else None,
             )
         return ControlLoop(
             factory(),

@@ -854,7 +854,9 @@ RUN_TEXTS = """async () => {
   };
   const out = Object.fromEntries(Object.entries(runs).map(([k, r]) => [k, endState(r)]));
   const metrics = {
-    step_hub_angle: { rise_time: 0.5234, overshoot: 3.14159, settling_time: 1.2 },
+    step_tip_angle: { rise_time: 0.5234, overshoot: 3.14159, settling_time: 1.2 },
+    // the hub's metrics beside them (quantised): the row shows the tip's, and says so
+    step_hub_angle: { rise_time: 0.644, overshoot: 0.0507, settling_time: 1.9 },
     peak_torque_nm: 2.0, peak_tip_deflection_m: 0.0123, rms_tracking_error_rad: 0.05 };
   // A run cut short after one sample (4 s asked for): its metrics have no duration.
   const oneSample = { ...base, status: 'faulted', requested_duration_s: 4, rows_recorded: 1,
@@ -864,6 +866,7 @@ RUN_TEXTS = """async () => {
                                        metrics: { duration_s: 3.9990000001 } });
   out.metrics = metricsSummary({ metrics });
   out.full = metricsSummary({ metrics }, { full: true });
+  out.hubOnly = metricsSummary({ metrics: { step_hub_angle: metrics.step_hub_angle } });
   out.tracking = metricsSummary({ metrics: { rms_tracking_error_rad: 0.0412, peak_torque_nm: 1 } });
   out.caption = runCaption({
     ...runs.fault,
@@ -889,11 +892,13 @@ def test_runs_panel_says_how_each_run_ended(module_page: Page) -> None:
     assert t["oneSample"] == ["FAULT", "1 sample"]
     assert t["fourSeconds"] == "4"  # the recorded duration, to three significant figures
     # Three significant figures; the table's cell short, the caption with the tip in mm.
-    assert t["metrics"] == "rise 0.523 s · OS 3.14 % · settle 1.2 s · peak τ 2 N·m"
+    assert t["metrics"] == "tip rise 0.523 s · OS 3.14 % · settle 1.2 s · peak τ 2 N·m"
     assert t["full"] == (
-        "rise 0.523 s · OS 3.14 % · settle 1.2 s · rms err 0.05 rad · peak τ 2 N·m"
+        "tip rise 0.523 s · OS 3.14 % · settle 1.2 s · rms err 0.05 rad · peak τ 2 N·m"
         " · peak tip 12.3 mm"
     )
+    # A run with the hub's metrics only (no tip estimate) says so.
+    assert t["hubOnly"].startswith("hub rise 0.644 s · OS 0.0507 %")
     assert t["tracking"] == "rms err 0.0412 rad · peak τ 1 N·m"
     cap = t["caption"]
     assert cap.startswith("strain feedback (kp=3, kv=1.2, g=1)")

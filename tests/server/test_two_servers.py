@@ -71,6 +71,10 @@ def test_the_two_loops_are_never_pinned_to_the_same_cpu(servers: list[LiveServer
         note = second["loop_cpu_note"]
         assert f"cpu {first['loop_cpu']}" in note and f"pid {servers[0].proc.pid}" in note, note
         assert "best-effort" in note, note
+        # ...and the stall limit a best-effort loop on the simulated rig runs with (the
+        # pinned loop keeps the shipped 5 ms).
+        assert "best effort: stall limit 50 ms" in note, note
+        assert "stall limit" not in first["loop_cpu_note"], first
         one, two = first["loop_isolation"], second["loop_isolation"]
         assert one["level"] == "server" and one["loop_cpus"] == [first["loop_cpu"]], one
         assert one["server_kept_off"] == [first["loop_cpu"]], one

@@ -42,14 +42,19 @@ export function endState(run) {
 /** The step or tracking metrics and the peak torque; `full` adds the rest (for the caption). */
 export function metricsSummary(run, { full = false } = {}) {
   const m = run.metrics || {};
-  const step = m.step_hub_angle || {};
-  const track = m.tracking_hub_angle || {};
+  // The tip's step metrics, as Compare shows them: the hub's measured angle is quantised by
+  // the encoder (a 1.57 rad target reads π/2, "0.05 % overshoot" for every law). The hub's
+  // only when a run has no tip estimate; the row says which.
+  const tip = m.step_tip_angle;
+  const step = tip || m.step_hub_angle || {};
+  const track = m.tracking_tip_angle || m.tracking_hub_angle || {};
   const parts = [];
   const add = (label, v, unit = "", scale = 1) => {
     const text = num(typeof v === "number" ? v * scale : v);
     if (text !== null) parts.push(`${label} ${text}${unit}`);
   };
-  add("rise", step.rise_time, " s");
+  const signal = tip || m.tracking_tip_angle ? "tip" : "hub";
+  add(`${signal} rise`, step.rise_time, " s");
   add("OS", step.overshoot, " %"); // analysis.StepMetrics.overshoot: [%] of the move
   add("settle", step.settling_time, " s");
   add("gain", track.gain);
