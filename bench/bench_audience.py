@@ -46,7 +46,9 @@ sys.path.insert(0, str(ROOT / "bench"))
 from bench_server import (  # noqa: E402 - after the path set-up
     LECTURER,
     cpu_seconds,
+    pct,
     start_server,
+    state_probe,
     stream_clients,
 )
 
@@ -164,21 +166,6 @@ def _spawn(ctx: Any, target: Any, n: int, per: int, head: tuple, tail: tuple,
     return procs
 
 
-def _state_probe(url: str, until: threading.Event, lat: list[float]) -> None:
-    with httpx.Client(base_url=url) as c:
-        k, t0 = 0, time.monotonic()
-        while not until.is_set():
-            t = time.monotonic()
-            c.get("/api/state").raise_for_status()
-            lat.append(time.monotonic() - t)
-            k += 1
-            until.wait(max(0.0, t0 + k / STATE_HZ - time.monotonic()))
-
-
-def _pct(values: list[float], q: float) -> float:
-    return float(np.percentile(values, q)) if values else float("nan")
-
-
 # --- one phase ------------------------------------------------------------------------------
 def phase(url: str, port: int, pid: int, auth: dict, n_nats: int, n_stream: int,
           seconds: float) -> dict[str, Any]:  # fmt: skip
@@ -214,7 +201,7 @@ def phase(url: str, port: int, pid: int, auth: dict, n_nats: int, n_stream: int,
     run_id = r.json()["run_id"]
     state_lat: list[float] = []
     stop = threading.Event()
-    probe = threading.Thread(target=_state_probe, args=(url, stop, state_lat))
+    probe = threading.Thread(target=state_probe, args=(url, stop, state_lat, STATE_HZ))
     probe.start()
     # The clients' window, measured here over the same seconds.
     time.sleep(max(0.0, start.value + SUBSCRIBE_S + seconds - time.monotonic()))
@@ -261,8 +248,8 @@ def phase(url: str, port: int, pid: int, auth: dict, n_nats: int, n_stream: int,
         "streams": n_stream,
         "end_reason": meta.get("end_reason"),
         "pe_p99_ms": float(np.percentile(pe, 99)) * 1e3,
-        "state_p99_ms": _pct(state_lat, 99) * 1e3,
-        "estop_p99_ms": _pct(estop_lat, 99) * 1e3,
+        "state_p99_ms": pct(state_lat, 99) * 1e3,
+        "estop_p99_ms": pct(estop_lat, 99) * 1e3,
         "cpu_rig_core": (cpu1[0] - cpu0[0]) / wall,
         "cpu_nats_core": (cpu1[1] - cpu0[1]) / wall,
         "nats_ms_per_viewer_s": (cpu1[1] - cpu0[1]) / wall / n_nats * 1e3 if n_nats else 0.0,

@@ -49,7 +49,9 @@ from bench_server import (  # noqa: E402 - after the path set-up
     clock_offset,
     cpu_seconds,
     loop_pid,
+    pct,
     start_server,
+    state_probe,
     stream_clients,
     until_complete,
 )
@@ -112,17 +114,6 @@ def _spawn(ctx: Any, target: Any, n: int, per: int, args: tuple, cpus: set[int])
     return procs
 
 
-def _state_probe(url: str, until: threading.Event, lat: list[float]) -> None:
-    with httpx.Client(base_url=url) as c:
-        k, t0 = 0, time.monotonic()
-        while not until.is_set():
-            t = time.monotonic()
-            c.get("/api/state").raise_for_status()
-            lat.append(time.monotonic() - t)
-            k += 1
-            until.wait(max(0.0, t0 + k / STATE_HZ - time.monotonic()))
-
-
 def phase(url: str, port: int, pid: int, auth: dict, n_view: int, n_stream: int,
           seconds: float) -> dict[str, Any]:  # fmt: skip
     ctx = mp.get_context("spawn")
@@ -154,7 +145,7 @@ def phase(url: str, port: int, pid: int, auth: dict, n_view: int, n_stream: int,
     run_id = r.json()["run_id"]
     state_lat: list[float] = []
     stop = threading.Event()
-    probe = threading.Thread(target=_state_probe, args=(url, stop, state_lat))
+    probe = threading.Thread(target=state_probe, args=(url, stop, state_lat, STATE_HZ))
     probe.start()
     while httpx.get(f"{url}/api/runs/{run_id}").json()["status"] in ("recording", "finishing"):
         time.sleep(0.1)
@@ -188,8 +179,8 @@ def phase(url: str, port: int, pid: int, auth: dict, n_view: int, n_stream: int,
         "cycles": int(data.shape[0]),
         "pe_p99": float(np.percentile(pe, 99)),
         "pe_max": float(pe.max()),
-        "state_p50": _pct(state_lat, 50),
-        "state_p99": _pct(state_lat, 99),
+        "state_p50": pct(state_lat, 50),
+        "state_p99": pct(state_lat, 99),
         "estop_p50": float(np.percentile(estop_lat, 50)),
         "estop_p99": float(np.percentile(estop_lat, 99)),
         "estop_in_window": left_in_window > 0,
@@ -201,10 +192,6 @@ def phase(url: str, port: int, pid: int, auth: dict, n_view: int, n_stream: int,
         "cpu_server": (cpu1[0] - cpu0[0]) / (cpu1[1] - cpu0[1]),
         "loop_pid": lp,
     }
-
-
-def _pct(values: list[float], q: float) -> float:
-    return float(np.percentile(values, q)) if values else float("nan")
 
 
 def report(rows: list[dict], load: tuple[float, float]) -> str:

@@ -30,6 +30,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -187,6 +188,24 @@ def rest_load(url: str, token: str, seconds: float, rate: float, out: mp.Queue) 
             errors += r.status_code >= 400
             k += 1
     out.put({"lat": lat, "errors": errors})
+
+
+def state_probe(url: str, until: threading.Event, lat: list[float], rate_hz: float) -> None:
+    """GET /api/state at ``rate_hz`` on absolute deadlines until ``until``; each latency [s]
+    appended to ``lat`` (the class and audience benches' state p50/p99)."""
+    with httpx.Client(base_url=url) as c:
+        k, t0 = 0, time.monotonic()
+        while not until.is_set():
+            t = time.monotonic()
+            c.get("/api/state").raise_for_status()
+            lat.append(time.monotonic() - t)
+            k += 1
+            until.wait(max(0.0, t0 + k / rate_hz - time.monotonic()))
+
+
+def pct(values: list[float], q: float) -> float:
+    """The q-th percentile, nan for no values."""
+    return float(np.percentile(values, q)) if values else float("nan")
 
 
 def until_complete(measure: Any, attempts: int = 3) -> dict[str, Any]:
