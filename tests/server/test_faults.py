@@ -17,6 +17,8 @@ from server_harness import LECTURER_TOKEN, LiveServer, start_server
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
+from devkit.tmpfs import mounted_tmpfs
+
 pytestmark = pytest.mark.slow
 
 
@@ -185,13 +187,8 @@ def test_run_limits_are_refused_naming_the_field(tmp_path: Path) -> None:
 @pytest.fixture
 def small_disk(tmp_path: Path):
     """A 4 MB tmpfs as the data directory (root only), unmounted afterwards."""
-    if os.geteuid() != 0:
-        pytest.skip("mounting a tmpfs needs root")
-    mnt = tmp_path / "disk"
-    mnt.mkdir()
-    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mnt)], check=True)
-    yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], check=False)
+    with mounted_tmpfs(tmp_path / "disk", "4m") as mnt:
+        yield mnt
 
 
 def test_storage_failures_keep_the_rig_safe_and_are_reported_once(

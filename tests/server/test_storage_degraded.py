@@ -13,7 +13,6 @@ Root-only cases (chattr, mount) skip with the reason elsewhere; CI runs as root.
 from __future__ import annotations
 
 import contextlib
-import os
 import shutil
 import sqlite3
 import subprocess
@@ -25,6 +24,8 @@ import httpx
 import pytest
 from server_harness import LECTURER_TOKEN, LiveServer, start_server, wait_for
 from websockets.sync.client import connect
+
+from devkit.tmpfs import mounted_tmpfs
 
 LECT = {"Authorization": f"Bearer {LECTURER_TOKEN}"}
 QUIET = {"viser": "false", "simulate_prewarm": "false", "lease_ttl_s": "600"}
@@ -246,18 +247,7 @@ def test_start_on_a_read_only_data_dir(tmp_path: Path, immutable: Any) -> None:
 def test_start_on_a_full_disk(tmp_path: Path) -> None:
     """A data directory on a full tmpfs: the server starts degraded; once space is freed the
     queue is saved."""
-    if os.geteuid() != 0:
-        pytest.skip("mounting a tmpfs needs root")
-    mnt = tmp_path / "full"
-    mnt.mkdir()
-    r = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mnt)],
-        capture_output=True,
-        text=True,
-    )
-    if r.returncode != 0:
-        pytest.skip(f"mount -t tmpfs is not permitted here: {r.stderr.strip()}")
-    try:
+    with mounted_tmpfs(tmp_path / "full", "4m") as mnt:
         filler = mnt / "filler"
         with open(filler, "wb") as f, contextlib.suppress(OSError):
             while True:
@@ -272,8 +262,6 @@ def test_start_on_a_full_disk(tmp_path: Path) -> None:
             filler.unlink()
             storage_back(srv.url)
             assert saved_names(mnt / "lab.db") == ["Ann", "Ben"]
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 def test_start_on_a_locked_database_merges_the_saved_queue(tmp_path: Path) -> None:

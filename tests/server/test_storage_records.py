@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
-import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -16,25 +14,16 @@ import httpx
 import pytest
 from server_harness import LECTURER_TOKEN, LiveServer, start_server, wait_for, wait_run_closed
 
+from devkit.tmpfs import mounted_tmpfs
+
 LECT = {"Authorization": f"Bearer {LECTURER_TOKEN}"}
 QUIET = {"viser": "false", "simulate_prewarm": "false", "lease_ttl_s": "600"}
 
 
 @pytest.fixture
 def tmpfs(tmp_path: Path) -> Iterator[Path]:
-    if os.geteuid() != 0:
-        pytest.skip("mounting a tmpfs needs root")
-    mnt = tmp_path / "disk"
-    mnt.mkdir()
-    r = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(mnt)],
-        capture_output=True,
-        text=True,
-    )
-    if r.returncode != 0:
-        pytest.skip(f"mount -t tmpfs is not permitted here: {r.stderr.strip()}")
-    yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], check=False)
+    with mounted_tmpfs(tmp_path / "disk", "16m") as mnt:
+        yield mnt
 
 
 def fill(path: Path) -> None:
