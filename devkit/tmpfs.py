@@ -14,10 +14,11 @@ __all__ = ["mounted_tmpfs"]
 
 
 @contextmanager
-def mounted_tmpfs(mnt: Path, size: str) -> Iterator[Path]:
+def mounted_tmpfs(mnt: Path, size: str, *, skip_if_refused: bool = True) -> Iterator[Path]:
     """Mount a tmpfs of ``size`` (e.g. ``"4m"``) at ``mnt`` (created), lazily unmounted after.
 
-    Skips the calling test when not root or when this machine does not permit the mount.
+    Skips the calling test when not root; a refused mount skips it too, or fails it with
+    ``skip_if_refused=False``.
     """
     if os.geteuid() != 0:
         pytest.skip("mounting a tmpfs needs root")
@@ -29,6 +30,8 @@ def mounted_tmpfs(mnt: Path, size: str) -> Iterator[Path]:
         check=False,
     )
     if r.returncode != 0:
+        if not skip_if_refused:
+            pytest.fail(f"mount -t tmpfs failed: {r.stderr.strip()}")
         pytest.skip(f"mount -t tmpfs is not permitted here: {r.stderr.strip()}")
     try:
         yield mnt

@@ -187,7 +187,7 @@ def test_run_limits_are_refused_naming_the_field(tmp_path: Path) -> None:
 @pytest.fixture
 def small_disk(tmp_path: Path):
     """A 4 MB tmpfs as the data directory (root only), unmounted afterwards."""
-    with mounted_tmpfs(tmp_path / "disk", "4m") as mnt:
+    with mounted_tmpfs(tmp_path / "disk", "4m", skip_if_refused=False) as mnt:
         yield mnt
 
 
